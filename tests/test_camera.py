@@ -131,3 +131,10 @@ def test_checked_rotation_names_the_element_and_cleans_rounding():
     with pytest.raises(InputError) as err:
         checked_rotation(R * 2, "cams.xml", "Photo[3]/Pose/Rotation")
     assert str(err.value).startswith("cams.xml: Photo[3]/Pose/Rotation: rotation is not orthonormal")
+
+
+def test_closed_form_inverse_of_k_with_skew():
+    cam = make_camera(skew=3.7)
+    np.testing.assert_allclose(cam.K_inv @ cam.K, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(cam.K_inv, np.linalg.inv(cam.K), rtol=1e-12, atol=1e-15)
+    assert cam.K_inv is cam.K_inv and not cam.K_inv.flags.writeable

@@ -97,6 +97,21 @@ class Camera:
         return self.K @ np.hstack([self.R, (-self.R @ self.C)[:, None]])
 
     @property
+    def K_inv(self) -> np.ndarray:
+        """``K^-1`` in closed form (K is upper-triangular); cached, since epipolar geometry asks
+        for it for every pair of photos and a general 3x3 inverse through LAPACK costs far more."""
+        cached = self.__dict__.get("_K_inv")
+        if cached is None:
+            fx, s, cx = self.K[0]
+            fy, cy = self.K[1, 1], self.K[1, 2]
+            cached = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)],
+                               [0.0, 1 / fy, -cy / fy],
+                               [0.0, 0.0, 1.0]])
+            cached.setflags(write=False)
+            object.__setattr__(self, "_K_inv", cached)
+        return cached
+
+    @property
     def viewing_direction(self) -> np.ndarray:
         """Unit vector, in world coordinates, along the optical axis (camera +z)."""
         return self.R[2].copy()

@@ -12,7 +12,9 @@ The paper's plain variant (ratio test only, axis-aligned-box centre of the point
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +32,7 @@ from .poses import PoseSet
 from .triangulation import max_ray_angle_deg, triangulate
 
 TEXTURE_COMPARE_PX = 48
+PHOTO_THREADS = 4          # photos decoded and described at once (bounded by the CPU count)
 
 
 @dataclass(frozen=True)
@@ -92,40 +95,35 @@ def locate_signs(poses: PoseSet, photos_dir, detections: list[Detection],
     ``progress(done, total, stage)`` is called as work proceeds; returning False cancels
     (an ``InterruptedError`` is raised and nothing is returned).
     """
-    import cv2
-
     from .poses import photo_path
 
     cameras = {c.name: c for c in poses.cameras}
-    tracks, loose = associate(cameras, detections, settings.association, settings.ground)
 
     def tick(done, total, stage):
         if progress is not None and progress(done, total, stage) is False:
             raise InterruptedError("localisation cancelled")
 
-    # One pass over the photos: each is decoded once, however many signs it shows.
-    needed: dict[str, list[int]] = {}
-    for t in tracks:
-        for i in t.detections:
-            needed.setdefault(detections[i].photo, []).append(i)
+    # One pass over the photos: each is decoded once, however many signs it shows. Decoding and
+    # SIFT run in OpenCV without the GIL, so the photos are read on worker threads while this
+    # thread associates the boxes across photos.
+    by_photo: dict[str, list[int]] = {}
+    for i, d in enumerate(detections):
+        if d.photo in cameras:
+            by_photo.setdefault(d.photo, []).append(i)
     views: dict[int, _ViewData] = {}
-    for k, (photo, idx) in enumerate(sorted(needed.items())):
-        tick(k, len(needed), "reading photos")
-        rgb = load_photo(photo_path(photos_dir, photo))
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        h, w = gray.shape
-        cam = cameras[photo]
-        if (w, h) != (cam.width, cam.height):
-            from .errors import InputError
-            raise InputError(photo_path(photos_dir, photo), None,
-                             f"photo is {w}x{h} px but the pose file says {cam.width}x{cam.height}")
-        for i in idx:
-            box = detections[i].box
-            x0, y0, x1, y1 = crop_window(box, w, h, settings.box_margin)
-            feats = extract_features(gray, box, settings.box_margin, settings.root_sift)
-            bx0, by0, bx1, by1 = crop_window(box, w, h, 0.0)
-            views[i] = _ViewData(feats, float(gray[by0:by1, bx0:bx1].mean()) / 255.0,
-                                 rgb[y0:y1, x0:x1].copy(), (x0, y0))
+    with ThreadPoolExecutor(max_workers=max(1, min(PHOTO_THREADS, os.cpu_count() or 1))) as pool:
+        futures = [pool.submit(_read_views, photo_path(photos_dir, photo), cameras[photo],
+                               [(i, detections[i].box) for i in idx], settings)
+                   for photo, idx in sorted(by_photo.items())]
+        try:
+            tracks, loose = associate(cameras, detections, settings.association, settings.ground)
+            for k, future in enumerate(futures):
+                tick(k, len(futures), "reading photos")
+                views.update(future.result())
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
 
     signs = []
     for k, track in enumerate(tracks):
@@ -140,6 +138,30 @@ def locate_signs(poses: PoseSet, photos_dir, detections: list[Detection],
                            detections[i].score, "seen in one photo only" if _alone(i, detections)
                            else "no other photo agrees with it") for i in loose]
     return Inventory(poses.georef, signs, unlocated)
+
+
+def _read_views(path, cam: Camera, boxes, settings: LocateSettings) -> dict[int, "_ViewData"]:
+    """Decode one photo and extract what each of its detections ``[(index, box)]`` contributes."""
+    import cv2
+
+    from .errors import InputError
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(path, None, "cannot read the photo (missing, unreadable or not an image)")
+    h, w = bgr.shape[:2]
+    if (w, h) != (cam.width, cam.height):
+        raise InputError(path, None, f"photo is {w}x{h} px but the pose file says {cam.width}x{cam.height}")
+    gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    out = {}
+    for i, box in boxes:
+        x0, y0, x1, y1 = crop_window(box, w, h, settings.box_margin)
+        feats = extract_features(gray, box, settings.box_margin, settings.root_sift)
+        bx0, by0, bx1, by1 = crop_window(box, w, h, 0.0)
+        # Only the crops are turned to RGB, not the whole photo.
+        out[i] = _ViewData(feats, float(gray[by0:by1, bx0:bx1].mean()) / 255.0,
+                           np.ascontiguousarray(bgr[y0:y1, x0:x1, ::-1]), (x0, y0))
+    return out
 
 
 def _alone(i: int, detections: list[Detection]) -> bool:

@@ -99,7 +99,7 @@ def fundamental_matrix(cam1: Camera, cam2: Camera) -> np.ndarray:
     t = cam2.R @ (cam1.C - cam2.C)
     tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
     E = tx @ R
-    return np.linalg.inv(cam2.K).T @ E @ np.linalg.inv(cam1.K)
+    return cam2.K_inv.T @ E @ cam1.K_inv
 
 
 def sampson_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
