@@ -109,3 +109,15 @@ def test_backbone_refuses_unknown_settings():
         resnet_fpn_backbone(18, "syncbn")
     with pytest.raises(ValueError, match="trainable_layers"):
         resnet_fpn_backbone(18, trainable_layers=6)
+
+
+def test_the_detector_keeps_every_input_at_its_own_pixel_scale():
+    from training.detector.model import build_detector
+
+    torch.manual_seed(0)
+    model = build_detector("faster", 18, tile=256).eval()
+    images = [torch.rand(3, 384, 512), torch.rand(3, 1024, 1024)]
+    batch, _ = model.transform(images)
+    # Padded to the stride multiple, never scaled to the 256 px training crop.
+    assert batch.image_sizes == [(384, 512), (1024, 1024)]
+    assert tuple(batch.tensors.shape[-2:]) == (1024, 1024)

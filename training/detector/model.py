@@ -12,14 +12,17 @@ variant      RPN                 feature pyramid             R-CNN sampling / bo
 ``bl_ga``    guided anchoring    FPN + balanced pyramid      IoU-balanced / balanced L1
 ===========  ==================  ==========================  ===================
 
-Tiles go through the network at their own size (no resizing: ``min_size = max_size = tile``),
-because signs are 20-50 px and shrinking a 1024 px tile to torchvision's 800 px would cost a
-fifth of them. Dense anchors are 16-256 px (one size per FPN level, three aspect ratios):
+Images go through the network at their own pixel scale, whatever their size (torchvision's
+transform would scale every input to ``min_size``/``max_size``: a model trained on 256 px crops
+would then shrink a 1024 px tile fourfold), because signs are 11-50 px and any shrinking loses
+the small ones. ``tile`` is only the training crop size, kept with the checkpoint. Dense anchors are 16-256 px (one size per FPN level, three aspect ratios):
 the paper's "anchor sizes [4, 8, 16, 32, 64]" are its FPN strides, and our signs never reach
 its 512 px anchors.
 """
 
 from __future__ import annotations
+
+import functools
 
 from roadsign_addon.core.templates import SIGN_CLASSES
 
@@ -66,6 +69,7 @@ def build_detector(variant: str = "bl_ga", depth: int = 18, norm: str = "gn", ti
         backbone, num_classes=num_classes, min_size=tile, max_size=tile,
         rpn_anchor_generator=anchors, rpn_batch_size_per_image=RPN_BATCH,
         box_batch_size_per_image=RCNN_BATCH, box_detections_per_img=100)
+    model.transform = native_scale_transform().from_torchvision(model.transform)
     if switches["balanced"]:
         model.roi_heads = RoIHeads.from_torchvision(model.roi_heads, sampler="iou_balanced",
                                                     box_loss="balanced_l1")
@@ -74,6 +78,25 @@ def build_detector(variant: str = "bl_ga", depth: int = 18, norm: str = "gn", ti
 
         model = with_guided_anchoring(model)
     return model
+
+
+@functools.cache
+def native_scale_transform():
+    """The transform class (made on first use: importing this module imports no torchvision)."""
+    from torchvision.models.detection.transform import GeneralizedRCNNTransform
+
+    class NativeScaleTransform(GeneralizedRCNNTransform):
+        """torchvision's normalise-and-batch transform without the resizing."""
+
+        @classmethod
+        def from_torchvision(cls, t: GeneralizedRCNNTransform) -> "NativeScaleTransform":
+            return cls(t.min_size, t.max_size, t.image_mean, t.image_std,
+                       size_divisible=t.size_divisible, fixed_size=t.fixed_size)
+
+        def resize(self, image, target=None):
+            return image, target
+
+    return NativeScaleTransform
 
 
 def describe(variant: str, depth: int) -> str:
