@@ -306,3 +306,20 @@ def test_the_synthetic_scenes_coco_reads_in_our_convention(tmp_path):
     path.write_text(json.dumps(full_photos(photos)))
     truth, _ = read_coco_ground_truth(path)
     assert truth["photos/001.jpg"] == [{"box": (3.25, 4.5, 20.0, 30.75), "class": "mandatory", "ignore": False}]
+
+
+def test_hardly_visible_and_tiny_boxes_count_as_difficult_only_when_asked(tmp_path):
+    anns = [ann(1, [10, 10, 20, 20], visible_fraction=0.95), ann(2, [50, 10, 20, 20], visible_fraction=0.3),
+            ann(3, [90, 10, 6, 20], visible_fraction=1.0)]
+    path = write_coco(tmp_path / "synth.json", anns, info=OURS)
+    every, images = read_coco_ground_truth(path)
+    assert [g["ignore"] for g in every["photos/a.jpg"]] == [False, False, False]
+    hard, _ = read_coco_ground_truth(path, min_visible=0.5, min_box_px=8)
+    assert [g["ignore"] for g in hard["photos/a.jpg"]] == [False, True, True]
+    # Finding only the clearly visible sign: a third of the recall, or all of it.
+    dets = read_detection_file(write_det(tmp_path / "det.json", {"a.jpg": [det([10, 10, 30, 30], 0.9)]}), images)
+    assert evaluate_detections(dets, every)["classes"]["warning"]["ap"] == pytest.approx(1 / 3)
+    assert evaluate_detections(dets, hard)["classes"]["warning"]["ap"] == 1.0
+    assert coco_ap50(dets, path, min_visible=0.5, min_box_px=8) == pytest.approx(1.0)
+    with pytest.raises(InputError, match=r"annotations\[0\]\.visible_fraction"):
+        read_coco_ground_truth(write_coco(tmp_path / "bad.json", [ann(1, [1, 1, 5, 5], visible_fraction=1.5)]))

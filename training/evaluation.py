@@ -251,14 +251,18 @@ def uses_our_pixel_convention(data: dict) -> bool:
     return any(m in text.lower() for m in OUR_CONVENTION_MARKERS)
 
 
-def read_coco_ground_truth(path: str | os.PathLike, category_map: dict | None = None) -> tuple[dict, dict]:
+def read_coco_ground_truth(path: str | os.PathLike, category_map: dict | None = None,
+                           min_visible: float = 0.0, min_box_px: float = 0.0) -> tuple[dict, dict]:
     """``(ground_truth, images)`` of a COCO detection file, boxes in our pixel convention.
 
     ``ground_truth``: file name -> ``[{"box": (x1, y1, x2, y2), "class": str, "ignore": bool}]``,
     every image present; ``images``: file name -> ``{"id", "file_name", "width", "height"}``.
     Category names map onto our classes case-insensitively; ``category_map`` maps other names
     (``{"Danger": "warning"}``) or leaves a category out (``{"car": None}``). ``iscrowd: 1`` or
-    ``ignore: true`` make an ignored box. The pixel convention is read from ``info`` (see the
+    ``ignore: true`` make an ignored box; so do, as VOC's "difficult" objects, a box whose
+    ``visible_fraction`` (where the file gives one, as the synthetic scenes do) is below
+    ``min_visible`` and a box whose shorter side is below ``min_box_px``: neither finding nor
+    missing such a box changes the score. The pixel convention is read from ``info`` (see the
     module docstring). Unknown categories or images, empty or negative boxes and boxes past the
     image border raise an InputError naming the element (``annotations[3].category_id``).
     """
@@ -298,10 +302,15 @@ def read_coco_ground_truth(path: str | os.PathLike, category_map: dict | None = 
         ignore = ann.get("ignore", False)
         if ignore not in (0, 1):
             raise InputError(path, f"{at}.ignore", f"expected true or false, got {ignore!r}")
+        visible = ann.get("visible_fraction", 1.0)
+        if isinstance(visible, bool) or not isinstance(visible, (int, float)) or not 0.0 <= visible <= 1.0:
+            raise InputError(path, f"{at}.visible_fraction", f"expected a fraction in [0, 1], got {visible!r}")
         if classes[cid] is None:
             continue
-        ground_truth[img["file_name"]].append({"box": tuple(float(v) for v in np.clip(box, lo, hi)),
-                                               "class": classes[cid], "ignore": bool(crowd or ignore)})
+        box = np.clip(box, lo, hi)
+        difficult = visible < min_visible or min(box[2] - box[0], box[3] - box[1]) < min_box_px
+        ground_truth[img["file_name"]].append({"box": tuple(float(v) for v in box), "class": classes[cid],
+                                               "ignore": bool(crowd or ignore or difficult)})
     return ground_truth, {img["file_name"]: img for img in by_id.values()}
 
 
@@ -341,7 +350,8 @@ def read_detection_file(path: str | os.PathLike, images: dict) -> dict:
 # pycocotools
 
 
-def coco_ap50(detections: dict, coco_path: str | os.PathLike, category_map: dict | None = None) -> float | None:
+def coco_ap50(detections: dict, coco_path: str | os.PathLike, category_map: dict | None = None,
+              min_visible: float = 0.0, min_box_px: float = 0.0) -> float | None:
     """pycocotools' AP at IoU 0.5, all areas, maxDets 100, averaged over classes with ground truth.
 
     ``detections`` as for ``evaluate_detections`` (photo keys as DET.json gives them). The ground
@@ -354,7 +364,7 @@ def coco_ap50(detections: dict, coco_path: str | os.PathLike, category_map: dict
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 
-    ground_truth, images = read_coco_ground_truth(coco_path, category_map)
+    ground_truth, images = read_coco_ground_truth(coco_path, category_map, min_visible, min_box_px)
     cat_id = {cls: k for k, cls in enumerate(SIGN_CLASSES, start=1)}
 
     def xywh(box):
@@ -524,16 +534,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="RESULT.json", help="write AP, counts and PR curves as JSON")
     parser.add_argument("--plot", metavar="PR.png", help="draw the precision-recall curves")
     parser.add_argument("--iou", type=float, default=0.5, help="IoU a detection needs to count (default 0.5)")
+    parser.add_argument("--min-visible", type=float, default=0.0, metavar="FRACTION",
+                        help="count boxes less visible than this (COCO 'visible_fraction') as difficult: "
+                             "ignored, as VOC does (default 0: every box counts)")
+    parser.add_argument("--min-box-px", type=float, default=0.0, metavar="PX",
+                        help="count boxes with a shorter side below this as difficult (default 0)")
     parser.add_argument("--category", type=_category_pair, action="append", default=[], metavar="NAME=CLASS",
                         help="map a COCO category name onto warning/prohibitory/mandatory; NAME= leaves it out")
 
 
 def run(args: argparse.Namespace) -> int:
     category_map = dict(args.category)
-    ground_truth, images = read_coco_ground_truth(args.coco, category_map)
+    ground_truth, images = read_coco_ground_truth(args.coco, category_map, args.min_visible, args.min_box_px)
     detections = read_detection_file(args.detections, images)
     result = evaluate_detections(detections, ground_truth, iou=args.iou)
-    result["coco_ap50"] = coco_ap50(detections, args.coco, category_map)
+    result["coco_ap50"] = coco_ap50(detections, args.coco, category_map, args.min_visible, args.min_box_px)
     result["detections"], result["ground_truth"] = os.fspath(args.detections), os.fspath(args.coco)
     print(format_table(result))
     if args.out:
