@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="VOC all-point AP@0.5 per class and mAP of detections (JSON)")
     _optional_arguments("training.evaluation", p)
 
+    p = sub.add_parser("evaluate-scenes", help="a checkpoint's AP on held-out synthetic scenes (rendered, cached)")
+    _optional_arguments("training.heldout", p)
+
     p = sub.add_parser("bench", help="benchmarks: each prints a table and writes JSON")
     benches = p.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
     for name, module, help_text in (
