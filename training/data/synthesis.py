@@ -13,9 +13,9 @@
    for the JPEG's and anti-aliasing's bleed, is filled by ``cv2.inpaint`` (Telea) from its
    surroundings. Poles stay (a pole without a plate is a fair negative).
 5. Each sign: a sprite of its class, turned in the image plane by up to 10 deg, scaled so its
-   longest side is ``size_px`` (20-50 px: the bench GSD), blurred by motion or defocus now and
-   then, alpha-blended (premultiplied) where it overlaps no other pasted sign. Its box is the
-   tight box of the pixels whose alpha exceeds 0.5. Then the tile is mirrored at random and
+   longest side is ``size_px`` (11-48 px: the signs of both scene presets, ci 11-30 and bench
+   22-48), blurred by motion or defocus now and then, alpha-blended (premultiplied) where it
+   overlaps no other pasted sign. Its box is the tight box of the pixels whose alpha exceeds 0.5. Then the tile is mirrored at random and
    given gamma (0.6-1.6), brightness and sensor noise. (Rotation is done per sprite, not per
    tile, so boxes stay tight.)
 6. Written: ``images/sd_NNNNNN.jpg``, ``coco.json`` (our pixel convention, as the scenes'
@@ -65,7 +65,7 @@ class SynthesisSettings:
 
     tile: int = 512
     per_class: int | None = None  # None: the largest class's count
-    size_px: tuple[float, float] = (20.0, 50.0)  # longest side of a pasted sign
+    size_px: tuple[float, float] = (11.0, 48.0)  # longest side of a pasted sign
     signs_per_tile: int = 4  # at most; each tile gets 1..this many
     sprites_per_class: int = 16
     sprite_px: int = 96
