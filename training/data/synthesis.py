@@ -16,8 +16,8 @@
    longest side is ``size_px`` (11-48 px: the signs of both scene presets, ci 11-30 and bench
    22-48), blurred by motion or defocus now and then, alpha-blended (premultiplied) where it
    overlaps no other pasted sign. Its box is the tight box of the pixels whose alpha exceeds
-   0.5. Then the tile is mirrored at random and given gamma (0.6-1.6), brightness and sensor noise. (Rotation is done per sprite, not per
-   tile, so boxes stay tight.)
+   0.5. Then the tile is mirrored at random and given gamma (0.6-1.6), brightness and sensor
+   noise. (Rotation is done per sprite, not per tile, so boxes stay tight.)
 6. Written: ``images/sd_NNNNNN.jpg``, ``coco.json`` (our pixel convention, as the scenes'
    COCO), ``balance.json`` and a printed table of the counts before and after (the paper's
    Figure 11: images holding each class, and signs of each class).
