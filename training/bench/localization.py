@@ -18,7 +18,8 @@ from roadsign_addon.core.localize import LocateSettings, load_photo, locate_sign
 from roadsign_addon.core.matching import epipolar_mask, extract_features, ratio_matches
 from roadsign_addon.core.poses import photo_path, read_poses
 
-MATCH_RADIUS_M = 0.5
+from .scoring import MATCH_RADIUS_M, sign_errors
+
 # Boxes a detector can be expected to report: most of the plate visible, not a sliver.
 MIN_VISIBLE_FRACTION = 0.5
 MIN_BOX_PX = 8
@@ -45,12 +46,7 @@ def stand_in_detections(truth: dict, poses, jitter_px: float, drop: float, seed:
 
 def score(inventory, truth: dict, dets, gt_ids, georef) -> dict:
     """Errors of located signs against the truth, and association precision / recall."""
-    gt = truth["signs"]
-    gt_centre = np.array([georef.to_local(np.array(s["center"])) for s in gt])
-    gt_normal = np.array([s["normal"] for s in gt])
     box_id = {(d.photo, d.box): int(i) for d, i in zip(dets, gt_ids)}
-    centre_cm, angle_deg, size_ok, texture_ok = [], [], [], []
-    matched_gt = set()
     correct_assoc = assigned = 0
     owner: dict[int, int] = {}
     for k, s in enumerate(inventory.signs):
@@ -61,31 +57,17 @@ def score(inventory, truth: dict, dets, gt_ids, georef) -> dict:
             owner[majority] = k
             correct_assoc += members.count(majority)
         assigned += len(members)
-        d = np.linalg.norm(gt_centre - s.center, axis=1)
-        same = np.array([g["class"] == s.sign_class for g in gt])
-        d[~same] = np.inf
-        j = int(np.argmin(d))
-        if d[j] > MATCH_RADIUS_M or j in matched_gt:
-            continue
-        matched_gt.add(j)
-        centre_cm.append(100 * d[j])
-        angle_deg.append(float(np.degrees(np.arccos(np.clip(np.dot(s.normal, gt_normal[j]), -1, 1)))))
-        size_ok.append(abs(s.size_m - gt[j]["size_m"]) < 1e-6)
-        texture_ok.append(s.texture.endswith(gt[j]["variant"]))
     multi = [i for i in set(gt_ids.tolist()) if len({d.photo for d, g in zip(dets, gt_ids) if g == i}) >= 2]
     boxes_of_multi = int(np.isin(gt_ids, multi).sum())
-
-    def stats(v):
-        return {"median": float(np.median(v)) if v else None, "p95": float(np.percentile(v, 95)) if v else None}
-
+    errors = sign_errors(inventory.signs, truth, georef, MATCH_RADIUS_M, findable=multi)
     return {
         "signs_located": len(inventory.signs),
-        "signs_matched": len(matched_gt),
+        "signs_matched": errors["signs_matched"],
         "signs_locatable": len(multi),
-        "centre_error_cm": stats(centre_cm),
-        "orientation_error_deg": stats(angle_deg),
-        "size_accuracy": float(np.mean(size_ok)) if size_ok else None,
-        "texture_accuracy": float(np.mean(texture_ok)) if texture_ok else None,
+        "centre_error_cm": errors["centre_error_cm"],
+        "orientation_error_deg": errors["orientation_error_deg"],
+        "size_accuracy": errors["size_accuracy"],
+        "texture_accuracy": errors["texture_accuracy"],
         "association_precision": correct_assoc / assigned if assigned else None,
         "association_recall": correct_assoc / boxes_of_multi if boxes_of_multi else None,
         "low_support": sum("low_support" in s.quality for s in inventory.signs),
