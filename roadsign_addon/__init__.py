@@ -37,9 +37,10 @@ def templates_blend_path() -> Path | None:
 def _classes() -> tuple:
     """The add-on's Blender classes in registration order (preferences first, panels last:
     a panel may draw what the classes before it define)."""
-    from .blender import import_operators, operators, panels, preferences
+    from .blender import detect_embed, import_operators, operators, panels, preferences
 
-    return (*preferences.classes, *operators.classes, *import_operators.classes, *panels.classes)
+    return (*preferences.classes, *operators.classes, *import_operators.classes, *panels.classes,
+            *detect_embed.classes)
 
 
 def register() -> None:

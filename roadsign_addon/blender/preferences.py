@@ -21,6 +21,20 @@ def default_detector_python() -> str:
     return str(python) if python.exists() else ""
 
 
+# The weights shipped with the project, relative to the checkout.
+DEFAULT_CHECKPOINT = "training/weights/default.pt"
+
+
+def default_checkpoint() -> str:
+    """The project's default detector weights when the add-on runs from a checkout holding
+    them, else ""."""
+    root = checkout_root()
+    if root is None:
+        return ""
+    path = root / DEFAULT_CHECKPOINT
+    return str(path) if path.is_file() else ""
+
+
 class RoadSignPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_PACKAGE
 
@@ -32,9 +46,10 @@ class RoadSignPreferences(bpy.types.AddonPreferences):
     )
     checkpoint: StringProperty(
         name="Detector Weights",
-        description="Trained detector checkpoint (.pt or .safetensors) loaded by the detector",
+        description="Trained detector checkpoint (.pt or .safetensors) loaded by the detector "
+                    "(the project's default weights when left empty)",
         subtype='FILE_PATH',
-        default="",
+        default=default_checkpoint(),
     )
 
     def draw(self, context):

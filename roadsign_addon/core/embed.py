@@ -1,0 +1,263 @@
+"""The Detect & Embed job without Blender: poses, ground, the detector worker, localisation.
+
+``EmbedJob`` does the work in small steps so that a modal operator can advance it from a timer
+and keep Blender responsive (``step()`` never blocks for long: the slow parts run in the worker
+process or on a thread), while background mode and the command line ``run()`` it to the end.
+It reads the user's files and writes nothing anywhere; the result is an ``Inventory`` for
+``blender/placement.place_signs``. Any failure is an ``InputError`` naming the file (or the
+photo, or the detector setting) at fault, raised from ``step()``; a failed or cancelled job has
+stopped its worker.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from .errors import InputError
+
+# Where the job's progress fraction goes by stage (the detector takes most of the time).
+STAGES = {"poses": (0.0, 0.03), "ground": (0.03, 0.08), "worker": (0.08, 0.12),
+          "detect": (0.12, 0.85), "locate": (0.85, 1.0)}
+LOCATE_METHODS = ("refined", "paper")
+Progress = Callable[[float, str], "bool | None"]
+
+
+@dataclass(frozen=True)
+class EmbedSettings:
+    """What a user may tune: the detector's threshold and tiling, and a little of localisation."""
+
+    score_threshold: float = 0.5     # detections below are ignored
+    tile: int = 1024                 # detector tile side (px); smaller uses less memory
+    overlap: int = 128
+    device: str = "auto"             # cpu, cuda or auto
+    method: str = "refined"          # "paper": ratio test only, box centre of the points, z = ax + by + c
+    min_points: int = 12             # fewer matched points: placed from the boxes alone (low_support)
+    max_reprojection_px: float = 2.0
+
+    def checked(self) -> "EmbedSettings":
+        def bad(name, why):
+            raise InputError(None, name, f"{getattr(self, name)!r}: {why}")
+
+        if not 0.0 <= float(self.score_threshold) <= 1.0:
+            bad("score_threshold", "expected a number in [0, 1]")
+        if int(self.tile) < 16:
+            bad("tile", "expected at least 16 px")
+        if not 0 <= int(self.overlap) < int(self.tile):
+            bad("overlap", "expected 0 <= overlap < tile")
+        if self.method not in LOCATE_METHODS:
+            bad("method", f"expected one of {', '.join(LOCATE_METHODS)}")
+        if int(self.min_points) < 3:
+            bad("min_points", "expected at least 3")
+        if not float(self.max_reprojection_px) > 0.0:
+            bad("max_reprojection_px", "expected a positive number of pixels")
+        return self
+
+    def worker_options(self) -> dict:
+        return {"tile": int(self.tile), "overlap": int(self.overlap),
+                "score_threshold": float(self.score_threshold)}
+
+    def locate_settings(self, ground=None):
+        from .localize import LocateSettings
+
+        base = LocateSettings.paper() if self.method == "paper" else LocateSettings()
+        return replace(base, min_points=int(self.min_points),
+                       max_reprojection_px=float(self.max_reprojection_px), ground=ground)
+
+
+class EmbedJob:
+    """Detect & Embed's work up to the inventory. ``step()`` until ``done``, or ``run()``.
+
+    ``fraction`` (0..1) and ``message`` say where it is; ``inventory`` is the result;
+    ``notes`` are things the user should know that are not errors.
+    """
+
+    def __init__(self, photos_dir, pose_file, python: str, checkpoint: str, tiles_dir=None,
+                 settings: EmbedSettings = EmbedSettings()):
+        self.photos_dir = Path(photos_dir) if photos_dir else None
+        self.pose_file = Path(pose_file) if pose_file else None
+        self.tiles_dir = Path(tiles_dir) if tiles_dir else None
+        self.python, self.checkpoint = python, checkpoint
+        self.settings = settings
+        self.fraction, self.message = 0.0, "starting"
+        self.done = False
+        self.inventory = None
+        self.notes: list[str] = []
+        self.poses = None
+        self.detections = []
+        self.worker = None
+        self._request = None
+        self._cancelled = threading.Event()
+        self._wait_s = 0.0
+        self._steps = self._work()
+
+    # --- driving ---
+
+    def step(self, wait_s: float = 0.0) -> bool:
+        """Advance a little (waiting up to ``wait_s`` for the worker); True once finished."""
+        if self.done:
+            return True
+        if self._cancelled.is_set():
+            raise InterruptedError("Detect & Embed cancelled")
+        self._wait_s = wait_s
+        try:
+            next(self._steps)
+        except StopIteration:
+            self.done = True
+        except BaseException:
+            self._stop_worker()
+            raise
+        return self.done
+
+    def run(self, progress: Progress | None = None):
+        """Run to the end, blocking; ``progress(fraction, message)`` returning False cancels."""
+        while not self.step(wait_s=0.2):
+            if progress is not None and progress(self.fraction, self.message) is False:
+                self.cancel()
+                raise InterruptedError("Detect & Embed cancelled")
+        if progress is not None:
+            progress(1.0, self.message)
+        return self.inventory
+
+    def cancel(self) -> None:
+        """Stop at once: the worker is shut down; the job cannot be resumed."""
+        self._cancelled.set()
+        if self._request is not None:
+            self._request.cancel()
+        self._stop_worker()
+        self._steps.close()
+
+    def _stop_worker(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+
+    def _at(self, stage: str, within: float, message: str) -> None:
+        lo, hi = STAGES[stage]
+        self.fraction = lo + (hi - lo) * min(max(within, 0.0), 1.0)
+        self.message = message
+
+    # --- the work, one yield per step ---
+
+    def _work(self):
+        from .poses import photo_path, read_poses
+
+        if self.photos_dir is None:
+            raise InputError(None, "Photos", "no photos folder is set")
+        if self.pose_file is None:
+            raise InputError(None, "Pose File", "no pose file is set")
+        self.settings.checked()
+        self._at("poses", 0.0, f"reading {self.pose_file.name}")
+        yield
+        self.poses = yield from self._in_thread(lambda: read_poses(self.pose_file, photos_dir=self.photos_dir))
+        cameras = self.poses.cameras
+        if not cameras:
+            raise InputError(self.pose_file, None, "the pose file holds no cameras")
+        ground = None
+        if self.tiles_dir is not None:
+            self._at("ground", 0.0, f"reading the ground from {self.tiles_dir.name}")
+            yield
+            ground = yield from self._in_thread(self._ground)
+
+        self._at("worker", 0.0, "starting the detector")
+        yield
+        from .worker_client import DetectorWorker
+
+        self.worker = DetectorWorker(self.python, self.checkpoint, self.settings.device)
+        while not self.worker.ready(self._wait_s):
+            yield
+        paths = [photo_path(self.photos_dir, c.name) for c in cameras]
+        by_path = {os.fspath(p): c for p, c in zip(paths, cameras)}
+        self._request = self.worker.detect(paths, self.settings.worker_options())
+        self._at("detect", 0.0, f"detecting signs in {len(paths)} photos")
+        yield
+        photos_done = 0
+        while not self._request.finished:
+            for event in self._request.poll(self._wait_s):
+                kind = event["type"]
+                if kind == "progress":
+                    within = event["done"] / max(event["total"], 1)
+                    self._at("detect", (photos_done + within) / len(paths),
+                             f"detecting: photo {photos_done + 1} of {len(paths)} ({event['photo']})")
+                elif kind == "result":
+                    self._add_detections(by_path[event["path"]], event)
+                    photos_done += 1
+                elif kind == "error":
+                    raise InputError(event.get("path"), None, _photo_error(event))
+                elif kind == "cancelled":
+                    raise InterruptedError("Detect & Embed cancelled")
+            yield
+        self.worker.close()
+        self.worker = None
+
+        self._at("locate", 0.0, f"locating {len(self.detections)} detections")
+        yield
+        from .localize import locate_signs
+
+        settings = self.settings.locate_settings(ground)
+
+        def progress(done, total, stage):
+            self._at("locate", done / max(total, 1), f"{stage} {done}/{total}")
+            return not self._cancelled.is_set()
+
+        self.inventory = yield from self._in_thread(
+            lambda: locate_signs(self.poses, self.photos_dir, self.detections, settings, progress))
+        self._at("locate", 1.0, f"{len(self.inventory.signs)} signs located from "
+                                f"{len(self.detections)} detections")
+
+    def _in_thread(self, work):
+        """Run ``work()`` on a thread, yielding until it is done; its result or its error."""
+        future: Future = Future()
+
+        def target():
+            try:
+                future.set_result(work())
+            except BaseException as e:
+                future.set_exception(e)
+
+        threading.Thread(target=target, daemon=True, name="roadsign-embed").start()
+        while not future.done():
+            if self._wait_s:
+                _wait(future, self._wait_s)
+            yield
+        return future.result()
+
+    def _ground(self):
+        from .ground import read_mesh_ground
+
+        folder = self.tiles_dir
+        if (folder / "tileset.json").is_file() and not (folder / "metadata.xml").is_file():
+            # 3D Tiles content is glTF, which only Blender's importer reads here.
+            self.notes.append(f"{folder}: the ground is not read from 3D Tiles; poles stand at the "
+                              "standard mounting height")
+            return None
+        return read_mesh_ground(folder, self.poses.georef)
+
+    def _add_detections(self, camera, event) -> None:
+        from .association import Detection
+        from .detections import check_detection
+
+        for i, det in enumerate(event["detections"]):
+            box, cls, score = check_detection(self.checkpoint, f"{event['photo']}[{i}]", det,
+                                              camera.width, camera.height)
+            self.detections.append(Detection(camera.name, box, cls, score))
+
+
+def _wait(future: Future, seconds: float) -> None:
+    try:
+        future.exception(timeout=seconds)
+    except Exception:   # a timeout, or the work's own error, which result() raises later
+        pass
+
+
+def _photo_error(event: dict) -> str:
+    code = event.get("code")
+    message = event.get("message", "")
+    if code == "unreadable_photo":
+        return "the detector cannot read this photo (missing, unreadable or not an image)"
+    if code == "out_of_memory":
+        return f"the detector ran out of memory on this photo; try a smaller tile ({message})"
+    return f"the detector failed on this photo: {message}"
