@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's plain method (ratio test only, box centre of the points, z = ax + by + c)")
     p.set_defaults(func=_locate)
 
+    p = sub.add_parser("embed", help="detect, locate and place the signs into a .blend (bpy module), "
+                                     "as batch.py does under blender -b")
+    from . import batch
+    batch.add_arguments(p)
+    p.set_defaults(func=batch.run)
+
     p = sub.add_parser("train", help="train a detector variant (the paper's schedule by default)")
     _optional_arguments("training.train", p)
 

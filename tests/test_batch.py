@@ -1,0 +1,103 @@
+"""Headless Detect & Embed: batch.py run as a script through the bpy module, and ``roadsign embed``."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roadsign_addon.core import templates as catalogue
+from tests.truth_detector import save_truth_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+# ``roadsign`` runs from the checkout: outside it the editable install finds ``roadsign_addon``
+# as a namespace package without its ``__init__`` (batch.py, a script, finds its package itself).
+pytest.importorskip("bpy")
+if not catalogue.TEMPLATES_BLEND.is_file():
+    pytest.skip("templates.blend has not been built", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, ci_scene):
+    tmp = tmp_path_factory.mktemp("batch")
+    save_truth_checkpoint(ci_scene, tmp / "truth.pt")
+    subprocess.run([sys.executable, "-c", "import bpy, sys; bpy.ops.wm.read_factory_settings(use_empty=True); "
+                    "bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])", str(tmp / "city.blend")], check=True,
+                   capture_output=True)
+    return tmp
+
+
+def arguments(files, ci_scene, out, inventory, **changes):
+    args = {"--blend": files / "city.blend", "--images": ci_scene / "photos", "--cameras": ci_scene / "cameras.xml",
+            "--tiles": ci_scene / "mesh", "--checkpoint": files / "truth.pt", "--python": sys.executable,
+            "--out": out, "--inventory": inventory, **changes}
+    return [str(v) for kv in args.items() for v in kv]
+
+
+@pytest.fixture(scope="module")
+def batch_run(files, ci_scene):
+    out, inventory = files / "out" / "city-signs.blend", files / "out" / "signs.geojson"
+    out.parent.mkdir()
+    done = subprocess.run([sys.executable, str(REPO / "roadsign_addon" / "batch.py"), "--",
+                           *arguments(files, ci_scene, out, inventory)], capture_output=True, text=True, cwd=files)
+    return done, out, inventory
+
+
+def test_batch_writes_the_blend_and_the_inventory_and_exits_0(batch_run, ci_scene):
+    done, out, inventory = batch_run
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    assert any("%" in line and "detecting: photo 27 of 27" in line for line in lines)
+    assert "roadsign embed: Road signs: 8 added, 0 updated, 0 kept, 0 rejected, 0 stale" in lines
+    assert sorted(p.name for p in out.parent.iterdir()) == ["city-signs.blend", "signs.geojson"]
+    fc = json.loads(inventory.read_text())
+    assert fc["crs"]["properties"]["name"] == json.loads((ci_scene / "ground_truth.json").read_text())["crs"]
+    truth = json.loads((ci_scene / "ground_truth.json").read_text())["signs"]
+    assert len(fc["features"]) == 8
+    for f in fc["features"]:
+        gap = min(np.linalg.norm(np.subtract(f["geometry"]["coordinates"], t["center"]))
+                  for t in truth if t["class"] == f["properties"]["class"])
+        assert gap < 0.3
+
+
+def test_the_saved_blend_holds_the_signs_at_the_inventory_positions(batch_run):
+    done, out, inventory = batch_run
+    assert done.returncode == 0
+    check = ("import bpy, json, sys; bpy.ops.wm.open_mainfile(filepath=sys.argv[1]); s = bpy.context.scene; "
+             "print(json.dumps({'origin': list(s['roadsign_origin']), 'libs': [l.filepath for l in bpy.data.libraries], "
+             "'signs': {o['inventory_id']: list(o.matrix_world.translation) for o in s.objects if 'roadsign_id' in o}}))")
+    seen = json.loads(subprocess.run([sys.executable, "-c", check, str(out)], capture_output=True, text=True,
+                                     check=True).stdout.strip().splitlines()[-1])
+    assert seen["libs"] == ["//" + os.path.relpath(Path(catalogue.TEMPLATES_BLEND).resolve(), out.parent)]
+    for f in json.loads(inventory.read_text())["features"]:
+        local = np.subtract(f["geometry"]["coordinates"], seen["origin"])
+        np.testing.assert_allclose(seen["signs"][f["id"]], local, atol=1e-3)
+
+
+@pytest.mark.parametrize("how", ["batch.py", "roadsign embed"])
+def test_a_failure_exits_non_zero_and_writes_no_blend(files, ci_scene, tmp_path, how):
+    out, inventory = tmp_path / "city-signs.blend", tmp_path / "signs.csv"
+    (tmp_path / "tiles").mkdir()   # no metadata.xml
+    args = arguments(files, ci_scene, out, inventory, **{"--tiles": tmp_path / "tiles"})
+    command = ([sys.executable, str(REPO / "roadsign_addon" / "batch.py"), "--"] if how == "batch.py"
+               else [sys.executable, "-m", "roadsign_addon.cli", "embed"])
+    done = subprocess.run(command + args, capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 2
+    assert f"roadsign embed: error: {tmp_path / 'tiles'}: metadata.xml: mesh tiles folder has no metadata.xml" \
+        in done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiles"]
+
+
+def test_roadsign_embed_writes_a_csv_inventory(files, ci_scene, tmp_path):
+    out, inventory = tmp_path / "city-signs.blend", tmp_path / "signs.csv"
+    done = subprocess.run([sys.executable, "-m", "roadsign_addon.cli", "embed",
+                           *arguments(files, ci_scene, out, inventory)], capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = inventory.read_text().splitlines()
+    assert rows[0].startswith("id,class,template") and len(rows) == 1 + 8
+    assert out.is_file() and sorted(p.name for p in tmp_path.iterdir()) == ["city-signs.blend", "signs.csv"]
