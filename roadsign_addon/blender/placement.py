@@ -8,7 +8,8 @@ An empty (``instance_type = 'COLLECTION'``) instancing its template's collection
 city file stays small and a rebuilt templates file updates every sign). Its world matrix is
 ``core.sign_transform.sign_matrix``. The empties live in the "Road Signs" collection, one child
 collection per class. Custom properties on each: ``class, template, texture, score, views,
-residual_m, quality, size_m, source`` (the photos it was detected in), ``pole_length_m``,
+residual_m, quality, size_m, source`` (the photos it was detected in), ``source_boxes`` (its box
+``x1, y1, x2, y2`` in each of those photos, flat, in the same order), ``pole_length_m``,
 ``inventory_id`` (its id in the inventory it came from) and ``roadsign_id``, the STABLE id it keeps
 across runs. The reconcile state: ``roadsign_placed_matrix`` (row-major 4x4 as placed),
 ``roadsign_placed_center``, ``roadsign_placed_class`` and ``roadsign_placed_template`` (the
@@ -414,12 +415,13 @@ def _write_sign(obj, sign_id, sign, collection, matrix, length) -> None:
     obj.instance_type = 'COLLECTION'
     obj.instance_collection = collection
     obj.matrix_world = Matrix(matrix.tolist())
-    photos = list(dict.fromkeys(str(d.get("photo")) for d in sign.source if isinstance(d, dict) and d.get("photo")))
+    photos, boxes = _photo_boxes(sign.source)
     props = {
         ID_KEY: sign_id, "inventory_id": str(sign.id), "class": sign.sign_class, "template": sign.template,
         "texture": sign.texture, "score": float(sign.score), "views": [str(v) for v in sign.views],
         "residual_m": float(sign.residual_m), "quality": [str(q) for q in sign.quality],
-        "size_m": float(sign.size_m), "source": photos, "pole_length_m": float(length),
+        "size_m": float(sign.size_m), "source": photos, "source_boxes": boxes,
+        "pole_length_m": float(length),
         PLACED_CENTER_KEY: [float(v) for v in sign.center], PLACED_CLASS_KEY: sign.sign_class,
         PLACED_TEMPLATE_KEY: sign.template,
         # As Blender holds it (float32), so an untouched sign compares equal on the next run.
@@ -427,6 +429,22 @@ def _write_sign(obj, sign_id, sign, collection, matrix, length) -> None:
     }
     for key, value in props.items():
         obj[key] = value
+
+
+def _photo_boxes(source) -> tuple[list[str], list[float]]:
+    """The photos a sign was detected in (each once, in detection order) and its box in each,
+    flat ``[4 * photos]`` (NaN where a detection carries no box of four numbers)."""
+    photos, boxes = [], []
+    for d in source:
+        if not isinstance(d, dict) or not d.get("photo") or str(d["photo"]) in photos:
+            continue
+        try:
+            box = [float(v) for v in d.get("box")]
+        except (TypeError, ValueError):
+            box = []
+        photos.append(str(d["photo"]))
+        boxes += box if len(box) == 4 else [float("nan")] * 4
+    return photos, boxes
 
 
 def _fit_pole(obj, pole, length: float, extensions: list, home) -> None:
