@@ -117,7 +117,7 @@ def test_accept_clears_the_flags_marks_reviewed_and_locks(scene):
     before = world(obj)
     assert bpy.ops.roadsign.accept_sign(lock=True) == {'FINISHED'}
     assert list(obj["quality"]) == [] and list(obj["quality_before_review"]) == ["low_support", "few_points"]
-    assert obj["roadsign_reviewed"] is True or obj["roadsign_reviewed"] == 1
+    assert obj["roadsign_reviewed"] is True
     assert obj["roadsign_locked"]
     report = place_signs(scene, street((0.05, -0.04, 0.02), 3.0))
     assert report.kept == ("S0000",) and sorted(report.updated) == ["S0001", "S0002", "S0003"]
@@ -231,7 +231,7 @@ def test_moving_a_sign_by_hand_marks_it_edited(scene):
         {"S0000": False, "S0001": False, "S0002": False, "S0003": True}
     placed["S0003"].location.x -= 0.05  # put back: no longer edited
     bpy.context.view_layer.update()
-    assert placed["S0003"]["roadsign_edited"] == 0
+    assert placed["S0003"]["roadsign_edited"] is False
     review.register_handlers()  # registering twice adds the handler once
     assert bpy.app.handlers.depsgraph_update_post.count(review._on_depsgraph_update) == 1
 
@@ -391,6 +391,9 @@ def test_refit_needs_a_pose_file_with_the_signs_photos(scene, ci_scene, tmp_path
     with pytest.raises(InputError, match="elsewhere.jpg"):
         review.refit_placed_sign(scene, obj, str(ci_scene / "cameras.xml"))
     np.testing.assert_allclose(world(obj), before, atol=1e-6)
+    activate(obj)
+    obj["source"], obj["source_boxes"] = ["004_north.jpg"], [1.0, 2.0, 3.0, 4.0]
+    assert bpy.ops.roadsign.refit_sign.poll() is False  # one photo cannot place a sign
 
 
 # --- export ---
