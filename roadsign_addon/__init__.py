@@ -37,21 +37,27 @@ def templates_blend_path() -> Path | None:
 def _classes() -> tuple:
     """The add-on's Blender classes in registration order (preferences first, panels last:
     a panel may draw what the classes before it define)."""
-    from .blender import detect_embed, import_operators, operators, panels, preferences
+    from .blender import detect_embed, import_operators, operators, panels, preferences, review
 
     return (*preferences.classes, *operators.classes, *import_operators.classes, *panels.classes,
-            *detect_embed.classes)
+            *detect_embed.classes, *review.classes)
 
 
 def register() -> None:
     import bpy
 
+    from .blender import review
+
     for cls in _classes():
         bpy.utils.register_class(cls)
+    review.register_handlers()
 
 
 def unregister() -> None:
     import bpy
 
+    from .blender import review
+
+    review.unregister_handlers()
     for cls in reversed(_classes()):
         bpy.utils.unregister_class(cls)

@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_arguments(p)
     p.set_defaults(func=batch.run)
 
+    p = sub.add_parser("export", help="the signs placed in a .blend, as they stand, to GeoJSON or CSV "
+                                      "(project CRS; bpy module)")
+    from .blender import export_inventory
+    export_inventory.add_arguments(p)
+    p.set_defaults(func=export_inventory.run)
+
     p = sub.add_parser("train", help="train a detector variant (the paper's schedule by default)")
     _optional_arguments("training.train", p)
 
