@@ -138,3 +138,17 @@ def test_closed_form_inverse_of_k_with_skew():
     np.testing.assert_allclose(cam.K_inv @ cam.K, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(cam.K_inv, np.linalg.inv(cam.K), rtol=1e-12, atol=1e-15)
     assert cam.K_inv is cam.K_inv and not cam.K_inv.flags.writeable
+
+
+@pytest.mark.parametrize("cams", [
+    [make_camera("brown", BROWN), make_camera("brown", [0.1, -0.02]), make_camera("brown", BROWN + [0.004])],
+    [make_camera("brown", BROWN), make_camera("rational", RATIONAL), make_camera("fisheye", FISHEYE)],
+    [make_camera("brown", []), make_camera("brown", [])],
+])
+def test_a_camera_stack_projects_as_each_camera_does(cams):
+    from roadsign_addon.core.outline_fit import CameraStack
+
+    X = ground_points(300)
+    got = CameraStack(cams).project(X)
+    for v, cam in enumerate(cams):
+        np.testing.assert_allclose(got[v], cam.project(X), rtol=0, atol=1e-9)

@@ -71,17 +71,6 @@ class AssociationSettings:
     max_outline_rms_fraction: float = 0.15
 
 
-def _inside(uv: np.ndarray, boxes: np.ndarray, growth: float, min_px: float) -> np.ndarray:
-    """``[P, B]``: whether point p lies in box b grown by ``growth`` of its size (>= min_px) per side."""
-    gx = np.maximum(growth * (boxes[:, 2] - boxes[:, 0]), min_px)
-    gy = np.maximum(growth * (boxes[:, 3] - boxes[:, 1]), min_px)
-    x1, x2 = boxes[:, 0] - gx, boxes[:, 2] + gx
-    y1, y2 = boxes[:, 1] - gy, boxes[:, 3] + gy
-    u, v = uv[:, :1], uv[:, 1:2]
-    with np.errstate(invalid="ignore"):
-        return (u >= x1) & (u <= x2) & (v >= y1) & (v <= y2)
-
-
 def face_arc_deg(X: np.ndarray, camera_centres: np.ndarray) -> float:
     """The smallest arc of azimuths (degrees) around ``X [3]`` holding every camera ``[N, 3]``."""
     d = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)[:, :2] - np.asarray(X)[:2]
@@ -113,8 +102,11 @@ def associate(cameras: dict[str, Camera], detections: list[Detection],
     n = len(detections)
     if n == 0:
         return [], []
+    from .outline_fit import CameraStack
+
     photos = sorted({d.photo for d in detections})
     photo_index = {p: i for i, p in enumerate(photos)}
+    stack = CameraStack([cameras[p] for p in photos])
     det_photo = np.array([photo_index[d.photo] for d in detections])
     det_class = np.array([d.sign_class for d in detections])
     boxes = np.array([d.box for d in detections], dtype=np.float64)
@@ -169,23 +161,34 @@ def associate(cameras: dict[str, Camera], detections: list[Detection],
     if len(X) == 0:
         return [], list(range(n))
 
+    # Detections grouped by photo, so the best box of each photo is one reduction per group.
+    by_photo = np.argsort(det_photo, kind="stable")                        # [n]
+    starts = np.flatnonzero(np.r_[True, np.diff(det_photo[by_photo]) != 0])  # [photos]
+    group_photo = det_photo[by_photo][starts]
+    gx = np.maximum(settings.box_growth * (boxes[:, 2] - boxes[:, 0]), settings.box_growth_min_px)
+    gy = np.maximum(settings.box_growth * (boxes[:, 3] - boxes[:, 1]), settings.box_growth_min_px)
+    grown = (boxes + np.stack([-gx, -gy, gx, gy], axis=1))[by_photo]     # [n, 4]
+
     def support(points: np.ndarray, sign_class: np.ndarray, free: np.ndarray):
         """Per point, the best free same-class box in each photo: [P, photos] det index or -1, and error."""
+        uv = stack.project(points)[det_photo[by_photo]].transpose(1, 0, 2)   # [P, n, 2] in its box's photo
+        with np.errstate(invalid="ignore"):
+            ok = ((uv[..., 0] >= grown[:, 0]) & (uv[..., 0] <= grown[:, 2])
+                  & (uv[..., 1] >= grown[:, 1]) & (uv[..., 1] <= grown[:, 3]))
+        ok &= (sign_class[:, None] == det_class[by_photo][None]) & free[by_photo][None]
+        dist = np.linalg.norm(uv - centres[by_photo][None], axis=2) / diag[by_photo][None]
+        dist = np.where(ok, dist, np.inf)                                   # [P, n]
+        low = np.minimum.reduceat(dist, starts, axis=1)                     # [P, photos]
+        # The first box of each photo at that minimum (ties go to the earlier detection).
+        column = np.where(dist == np.repeat(low, np.diff(np.r_[starts, len(by_photo)]), axis=1),
+                          np.arange(len(by_photo))[None], len(by_photo))
+        first = np.minimum.reduceat(column, starts, axis=1)
+        has = np.isfinite(low)
         best = np.full((len(points), len(photos)), -1)
         err = np.full((len(points), len(photos)), np.inf)
-        for p_i, photo in enumerate(photos):
-            idx = np.flatnonzero((det_photo == p_i) & free)
-            if len(idx) == 0:
-                continue
-            uv = cameras[photo].project(points)
-            inside = _inside(uv, boxes[idx], settings.box_growth, settings.box_growth_min_px)
-            inside &= sign_class[:, None] == det_class[idx][None, :]
-            dist = np.linalg.norm(uv[:, None, :] - centres[idx][None], axis=2) / diag[idx][None]
-            dist = np.where(inside, dist, np.inf)
-            j = np.argmin(dist, axis=1)
-            has = np.isfinite(dist[np.arange(len(points)), j])
-            best[has, p_i] = idx[j[has]]
-            err[has, p_i] = dist[has, j[has]]
+        rows, groups = np.nonzero(has)
+        best[rows, group_photo[groups]] = by_photo[first[rows, groups]]
+        err[rows, group_photo[groups]] = low[rows, groups]
         return best, err
 
     free = np.ones(n, bool)

@@ -198,12 +198,18 @@ class Camera:
 # -- distortion models --------------------------------------------------------------------------
 
 def distort(xn: np.ndarray, dist: np.ndarray, model: str = "brown") -> np.ndarray:
-    """Apply a distortion model to undistorted normalised coordinates ``[N, 2]``."""
+    """Apply a distortion model to undistorted normalised coordinates ``[N, 2]``.
+
+    ``dist``: the model's coefficients ``[K]``, or one row of them per point ``[N, K]`` (points
+    of several cameras of the same model projected at once).
+    """
     xn = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
     names = DISTORTION_MODELS[model]
-    c = np.zeros(len(names))
-    d = np.asarray(dist, dtype=np.float64).reshape(-1)
-    c[: d.size] = d
+    d = np.asarray(dist, dtype=np.float64)
+    d = d.reshape(-1) if d.ndim < 2 else d
+    c = np.zeros(d.shape[:-1] + (len(names),))
+    c[..., : d.shape[-1]] = d
+    c = c.T   # coefficient first: c[0] is k1 (a number, or [N] per point)
     x, y = xn[:, 0], xn[:, 1]
     if model == "fisheye":
         r = np.hypot(x, y)

@@ -49,16 +49,28 @@ class CameraStack:
         self.C = np.stack([c.C for c in cams])            # [V, 3]
         self.K = np.stack([c.K for c in cams])            # [V, 3, 3]
         self.pinhole = all(not np.any(c.dist) for c in cams)
+        # Cameras of one distortion model are distorted in one pass, coefficients per point.
+        models = {c.model for c in cams}
+        self.model = models.pop() if len(models) == 1 else None
+        if self.model is not None and not self.pinhole:
+            k = max(c.dist.size for c in cams)
+            self.D = np.stack([np.pad(c.dist, (0, k - c.dist.size)) for c in cams])   # [V, K]
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """World points ``[N, 3]`` -> pixels ``[V, N, 2]`` (NaN behind a camera)."""
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
         Xc = np.einsum("vij,vnj->vni", self.R, X[None] - self.C[:, None])
         z = Xc[..., 2:3]
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = np.where(z > 0, Xc[..., :2] / z, np.nan)
         if not self.pinhole:
             from .camera import distort
-            xn = np.stack([distort(xn[v], c.dist, c.model) for v, c in enumerate(self.cams)])
+            if self.model is not None:
+                V, N = xn.shape[:2]
+                per_point = np.broadcast_to(self.D[:, None, :], (V, N, self.D.shape[1])).reshape(V * N, -1)
+                xn = distort(xn.reshape(-1, 2), per_point, self.model).reshape(V, N, 2)
+            else:
+                xn = np.stack([distort(xn[v], c.dist, c.model) for v, c in enumerate(self.cams)])
         K = self.K
         u = K[:, None, 0, 0:1] * xn[..., 0:1] + K[:, None, 0, 1:2] * xn[..., 1:2] + K[:, None, 0, 2:3]
         v = K[:, None, 1, 1:2] * xn[..., 1:2] + K[:, None, 1, 2:3]
