@@ -32,6 +32,7 @@ from .poses import PoseSet
 from .triangulation import max_ray_angle_deg, triangulate
 
 TEXTURE_COMPARE_PX = 48
+YAW_SEARCH_PX = 32         # the yaw search compares coarser rectifications, at many yaws
 PHOTO_THREADS = 4          # photos decoded and described at once (bounded by the CPU count)
 
 
@@ -220,9 +221,9 @@ def _locate_track(track: SignTrack, detections: list[Detection], cameras: dict[s
         centre, size_est, normal = fit.centre, fit.size_m, fit.normal
     size = catalogue.nearest_size(sign_class, size_est)
     member_views = [views[i] for i in members]
-    variant, texture_scores = _choose_variant(sign_class, size, centre, normal, member_views, cams)
     if settings.refine_yaw_by_texture:
-        normal = _refine_yaw(sign_class, size, variant, centre, normal, member_views, cams)
+        normal, variant, texture_scores = _refine_yaw(sign_class, size, centre, normal, member_views, cams)
+    else:
         variant, texture_scores = _choose_variant(sign_class, size, centre, normal, member_views, cams)
     tmpl = catalogue.template(catalogue.template_id(sign_class, size, variant))
     pole_base = centre.copy()
@@ -340,42 +341,64 @@ def _rectified_crops(sign_class, size, centre, normals: np.ndarray, views: list[
     return np.stack(out) if out else np.zeros((0, len(normals), n, n, 3))
 
 
-def _similarity(rectified: np.ndarray, texture_rgba: np.ndarray) -> np.ndarray:
-    """Normalised cross-correlation of rectified crops ``[V, Y, n, n, 3]`` with a texture inside
-    the plate's shape, averaged over the views: ``[Y]`` (zeros without views)."""
-    mask = texture_rgba[..., 3] > 127
-    ref = texture_rgba[..., :3].astype(np.float64)[mask]
-    ref = (ref - ref.mean(axis=0)).ravel()
+def _artwork(sign_class: str, size: float, n: int) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The class's artwork variants at ``n`` px, for comparing with rectified crops: the variant
+    names, the plate mask ``[n, n]`` (the variants of a class share the plate's shape) and each
+    variant's colours inside it, mean-free and unit-norm ``[variants, M * 3]``."""
+    key = (sign_class, float(size), int(n))
+    if key not in _ARTWORK:
+        names = list(catalogue.variants(sign_class))
+        rgba = [catalogue.texture(catalogue.template_id(sign_class, size, v), size_px=n) for v in names]
+        mask = np.all([t[..., 3] > 127 for t in rgba], axis=0)
+        refs = np.stack([t[..., :3].astype(np.float64)[mask] for t in rgba])    # [variants, M, 3]
+        refs = (refs - refs.mean(axis=1, keepdims=True)).reshape(len(names), -1)
+        refs /= np.maximum(np.linalg.norm(refs, axis=1, keepdims=True), 1e-12)
+        _ARTWORK[key] = (names, mask, refs)
+    return _ARTWORK[key]
+
+
+_ARTWORK: dict = {}
+
+
+def _similarity(rectified: np.ndarray, mask: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    """Normalised cross-correlation of rectified crops ``[V, Y, n, n, 3]`` with each artwork
+    ``refs [A, M * 3]`` inside the plate ``mask [n, n]``, averaged over the views: ``[A, Y]``
+    (zeros without views)."""
     if rectified.shape[0] == 0:
-        return np.zeros(rectified.shape[1])
+        return np.zeros((len(refs), rectified.shape[1]))
     got = rectified[:, :, mask, :]                                    # [V, Y, M, 3]
     got = got - got.mean(axis=2, keepdims=True)
-    got = got.reshape(got.shape[0], got.shape[1], -1)
-    denom = np.linalg.norm(got, axis=2) * np.linalg.norm(ref)
-    ncc = np.divide(got @ ref, denom, out=np.zeros(denom.shape), where=denom > 0)
-    return ncc.mean(axis=0)
+    got = got.reshape(got.shape[0], got.shape[1], -1)                 # [V, Y, M * 3]
+    norm = np.linalg.norm(got, axis=2)                                # [V, Y]
+    ncc = (refs @ got.reshape(-1, got.shape[2]).T).reshape(len(refs), *norm.shape)   # [A, V, Y]
+    ncc = np.divide(ncc, norm[None], out=np.zeros(ncc.shape), where=norm[None] > 0)
+    return ncc.mean(axis=1)
 
 
 def _choose_variant(sign_class, size, centre, normal, views: list[_ViewData], cams: list[Camera]):
     """The artwork variant whose texture best matches the photos, with every variant's score
     (normalised cross-correlation of the rectified crops with each variant, averaged over photos)."""
+    names, mask, refs = _artwork(sign_class, size, TEXTURE_COMPARE_PX)
     rectified = _rectified_crops(sign_class, size, centre, normal[None], views, cams)
-    scores = {v: float(_similarity(rectified, catalogue.texture(catalogue.template_id(sign_class, size, v),
-                                                                 size_px=TEXTURE_COMPARE_PX))[0])
-              for v in catalogue.variants(sign_class)}
+    scores = {v: float(x) for v, x in zip(names, _similarity(rectified, mask, refs)[:, 0])}
     return max(scores, key=scores.get), scores
 
 
-def _refine_yaw(sign_class, size, variant, centre, normal, views, cams, span_deg=16.0):
-    """The yaw (about the centre) at which the photos, rectified onto the plate, best match the
-    chosen artwork: a wrong yaw shears every oblique view's rectification, and views from either
-    side of the normal shear the opposite way. Coarse-to-fine search; returns the new normal."""
-    n = 32
-    tex = catalogue.texture(catalogue.template_id(sign_class, size, variant), size_px=n)
+def _refine_yaw(sign_class, size, centre, normal, views, cams, span_deg=16.0):
+    """The yaw (about the centre) and artwork variant at which the photos, rectified onto the
+    plate, best match: a wrong yaw shears every oblique view's rectification, and views from
+    either side of the normal shear the opposite way. Coarse-to-fine over yaw, every variant
+    scored at every yaw (rectifying costs far more than comparing). Returns the new normal, the
+    variant and every variant's score at that yaw."""
+    n = YAW_SEARCH_PX
+    names, mask, refs = _artwork(sign_class, size, n)
     best = float(np.arctan2(normal[1], normal[0]))
+    scores = None
     for step, span in ((4.0, span_deg), (1.0, 3.0)):
         yaws = best + np.radians(np.arange(-span, span + 1e-9, step))
         normals = np.stack([np.cos(yaws), np.sin(yaws), np.zeros(len(yaws))], axis=1)
-        scores = _similarity(_rectified_crops(sign_class, size, centre, normals, views, cams, n), tex)
-        best = float(yaws[int(np.argmax(scores))])
-    return np.array([np.cos(best), np.sin(best), 0.0])
+        scores = _similarity(_rectified_crops(sign_class, size, centre, normals, views, cams, n), mask, refs)  # [A, Y]
+        a, y = np.unravel_index(int(np.argmax(scores)), scores.shape)
+        best = float(yaws[y])
+    return (np.array([np.cos(best), np.sin(best), 0.0]), names[a],
+            {v: float(x) for v, x in zip(names, scores[:, y])})

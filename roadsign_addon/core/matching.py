@@ -16,7 +16,7 @@ from .camera import Camera
 
 LOWE_RATIO = 0.8          # the paper's d1/d2 threshold
 BOX_MARGIN = 0.25         # of the box size, on every side
-MIN_CROP_PX = 96          # a crop's shorter side is upsampled to at least this
+MIN_CROP_PX = 64          # a crop's shorter side is upsampled to at least this
 MAX_UPSAMPLE = 4.0
 
 
