@@ -22,7 +22,7 @@ test: $(VENV_STAMP)
 	$(PY) -m pytest -q
 
 demo: $(VENV_STAMP)
-	$(PY) -m roadsign_addon.cli synth-scene --preset ci --seed 0 --out demo/scene
+	$(PY) -m roadsign_addon.cli demo --out demo
 
 # The installable extension zips (one per platform) in dist/.
 extension: $(VENV_STAMP)

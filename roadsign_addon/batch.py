@@ -42,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     """Do the job; raises InputError on bad input (the caller prints it and exits non-zero)."""
+    embed(args)
+    return 0
+
+
+def embed(args):
+    """Detect & Embed as ``run`` does it; returns the inventory that was placed and written."""
     import bpy
 
     from .blender.detect_embed import detector_paths
@@ -96,7 +102,7 @@ def run(args) -> int:
             if leftover.exists():
                 leftover.unlink()
     print(f"roadsign embed: {len(inventory.signs)} signs -> {out}, {inventory_path}", flush=True)
-    return 0
+    return inventory
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
             ("detector", "detector_speed", "tiles per second of each detector variant against the stock model")):
         _optional_arguments(f"training.bench.{module}", benches.add_parser(name, help=help_text))
 
+    p = sub.add_parser("demo", help="the main job end to end on the synthetic demo city: before / after "
+                                    "renders, out.blend, inventory, errors against the truth")
+    _optional_arguments("training.demo", p)
+
     p = sub.add_parser("synth-scene", help="render a synthetic oblique city with ground truth")
     _optional_arguments("training.synth_city", p)
     return parser
