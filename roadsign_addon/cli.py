@@ -124,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module, help_text in (
             ("localization", "localization", "localisation accuracy and speed on a synthetic scene's truth"),
             ("placement", "placement", "placing signs in Blender: time and .blend growth"),
-            ("detector", "detector_speed", "tiles per second of each detector variant against the stock model")):
+            ("detector", "detector_speed", "tiles per second of each detector variant against the stock model"),
+            ("e2e", "e2e", "Detect & Embed with the real detector on a synthetic scene, against its truth")):
         _optional_arguments(f"training.bench.{module}", benches.add_parser(name, help=help_text))
 
     p = sub.add_parser("demo", help="the main job end to end on the synthetic demo city: before / after "
