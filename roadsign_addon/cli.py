@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="VOC all-point AP@0.5 per class and mAP of detections (JSON)")
     _optional_arguments("training.evaluation", p)
 
+    p = sub.add_parser("ablation", help="the paper's Table 2 on our data: train and score every row")
+    _optional_arguments("training.ablation", p)
+
     p = sub.add_parser("evaluate-scenes", help="a checkpoint's AP on held-out synthetic scenes (rendered, cached)")
     _optional_arguments("training.heldout", p)
 

@@ -145,7 +145,7 @@ def parse_data_specs(texts) -> list[DataSpec]:
 
 
 def dataset_from_specs(specs, crop: int | None = None, seed: int = 0, train: bool = True,
-                       synthesis=None, progress: bool = True):
+                       synthesis=None, progress: bool = True, length: int | None = None):
     """The :class:`~training.data.datasets.MixedData` of the sources named by ``--data`` specs.
 
     ``specs``: strings or :class:`DataSpec`. ``scenes`` specs render (or take from the cache)
@@ -155,7 +155,8 @@ def dataset_from_specs(specs, crop: int | None = None, seed: int = 0, train: boo
     sources' signs as existing; ``sd:DIR`` reads an earlier synthesis. With ``crop`` (px) each
     source is served as :class:`~training.data.datasets.SignCrops` of that size (windows around
     each sign and a quarter random ones), else as whole images. ``train`` adds the random
-    augmentation (flip, rotation, gamma, brightness).
+    augmentation (flip, rotation, gamma, brightness). ``length``: items per epoch (default all
+    sources' items once), so runs on different data can be given the same number of iterations.
     """
     from dataclasses import replace
 
@@ -192,4 +193,4 @@ def dataset_from_specs(specs, crop: int | None = None, seed: int = 0, train: boo
             sources.append(SignCrops(images_of[k], crop, transform=transform, seed=seed + k))
         else:
             sources.append(AnnotatedImages(images_of[k], None, transform, seed + k))
-    return MixedData(sources, [s.weight for s in specs], seed=seed)
+    return MixedData(sources, [s.weight for s in specs], length=length, seed=seed)

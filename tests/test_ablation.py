@@ -1,0 +1,56 @@
+"""The ablation command: every row trains the same number of iterations on its data and is scored."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from roadsign_addon.core.errors import InputError
+from training import ablation
+
+pytestmark = pytest.mark.slow
+
+
+def test_rows_train_equal_iterations_on_their_data_and_resume(ci_scene, tmp_path, monkeypatch):
+    import training.data.specs as specs_module
+    import training.heldout as heldout
+
+    real = specs_module.dataset_from_specs
+    asked = []
+
+    def dataset_from_specs(specs, **kwargs):
+        asked.append((list(specs), kwargs["length"]))
+        # Synthesis renders sprites for minutes; the test keeps the scenes and checks the spec.
+        return real([s for s in specs if not s.startswith("sd:")], **kwargs)
+
+    scored = []
+
+    def evaluate_on_scenes(model, preset, seeds, device, progress=True):
+        scored.append((str(model), preset, tuple(seeds)))
+        return {"map": 0.5, "coco_ap50": 0.45, "classes": {"warning": {"ap": 0.4}, "prohibitory": {"ap": 0.6},
+                                                          "mandatory": {"ap": None}}}
+
+    monkeypatch.setattr(specs_module, "dataset_from_specs", dataset_from_specs)
+    monkeypatch.setattr(heldout, "evaluate_on_scenes", evaluate_on_scenes)
+    rows = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],
+                                 progress=False)
+    assert [r["row"] for r in rows] == ["Faster", "+SD"]
+    assert asked == [(["scenes:ci:0"], 2), (["scenes:ci:0", "sd:8"], 2)]   # 1 iteration x batch 2 per epoch
+    assert all(r["iterations"] == 4 for r in rows)
+    assert [s[1:] for s in scored] == [("ci", (1,)), ("ci", (1,))]
+    for r in rows:
+        state = json.loads((tmp_path / ablation.row_folder(r["row"]) / "result.json").read_text())
+        assert state["map"] == 0.5 and state["config"] == f"{r['variant']}-r18"
+    table = ablation.format_table(rows)
+    assert "| +SD | faster-r18 | yes | 0.500 | 0.400 | 0.600 | - | 0.897 |" in table
+    # A second run finds the rows done and trains nothing.
+    asked.clear()
+    again = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],
+                                  progress=False)
+    assert asked == [] and again == rows
+
+
+def test_test_scenes_must_be_held_out(tmp_path):
+    with pytest.raises(InputError, match="share seeds"):
+        ablation.run_ablation(tmp_path, "ci:0-3", "ci:3-5", 100)

@@ -1,0 +1,123 @@
+"""``roadsign ablation``: the paper's Table 2 on our data, one training run per row, one test set.
+
+Rows, as the paper builds them (each of the last two adds balanced learning to the SD rows, as
+their mAPs in the paper say: +BL 0.921 > +GA&SD 0.906):
+
+=========  =========  ===================
+row        variant    data synthesis (SD)
+=========  =========  ===================
+Faster     faster     no
++GA        ga         no
++SD        faster     yes
++GA&SD     ga         yes
++BL        bl         yes
++BL&GA     bl_ga      yes
+=========  =========  ===================
+
+Every row trains from scratch for the same number of iterations (four epochs of equal length,
+the rate dropping tenfold for the last) on the same rendered scenes, with ``sd:N`` added where
+the row has SD, and is scored by ``evaluate-scenes`` on held-out scenes. Rows already trained in
+``--out`` (their ``result.json`` present) are not run again, so the command resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from roadsign_addon.core.errors import InputError
+from roadsign_addon.core.files import write_text_atomic
+
+ROWS = (("Faster", "faster", False), ("+GA", "ga", False), ("+SD", "faster", True),
+        ("+GA&SD", "ga", True), ("+BL", "bl", True), ("+BL&GA", "bl_ga", True))
+PAPER_MAP = {"Faster": 0.832, "+GA": 0.842, "+SD": 0.897, "+GA&SD": 0.906, "+BL": 0.921, "+BL&GA": 0.935}
+EPOCHS = 4
+
+
+def row_folder(name: str) -> str:
+    return {"Faster": "faster", "+GA": "ga", "+SD": "sd", "+GA&SD": "ga_sd", "+BL": "bl", "+BL&GA": "bl_ga"}[name]
+
+
+def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: int, depth: int = 18,
+                 tile: int = 256, iterations: int = 1200, lr: float = 0.01, batch_size: int = 2,
+                 threads: int = 0, rows=None, progress: bool = True) -> list[dict]:
+    from .data.specs import dataset_from_specs, parse_data_spec
+    from .heldout import evaluate_on_scenes
+    from .train import TrainSettings, train
+
+    test = parse_data_spec(f"scenes:{test_scenes}")
+    trained = parse_data_spec(f"scenes:{train_scenes}")
+    if set(test.seeds) & set(trained.seeds) and test.preset == trained.preset:
+        raise InputError(None, "--test", f"the test scenes share seeds {sorted(set(test.seeds) & set(trained.seeds))} "
+                                         "with the training scenes; held-out means never trained on")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    per_epoch = max(1, math.ceil(iterations / EPOCHS))
+    results = []
+    for name, variant, with_sd in ROWS:
+        if rows is not None and name not in rows:
+            continue
+        folder = out / row_folder(name)
+        done = folder / "result.json"
+        if done.is_file():
+            results.append(json.loads(done.read_text()))
+            continue
+        specs = [f"scenes:{train_scenes}"] + ([f"sd:{sd_per_class}"] if with_sd else [])
+        data = dataset_from_specs(specs, crop=tile, seed=0, train=True, progress=progress,
+                                  length=per_epoch * batch_size)
+        settings = TrainSettings(config=f"{variant}-r{depth}", tile=tile, epochs=EPOCHS, lr=lr,
+                                 lr_steps=(EPOCHS - 1,), batch_size=batch_size,
+                                 warmup_iterations=min(200, per_epoch), threads=threads,
+                                 checkpoint_every=max(50, per_epoch // 2))
+        model = train(settings, data, folder, progress=progress)
+        scored = evaluate_on_scenes(model, test.preset, test.seeds, "cpu", progress=progress)
+        row = {"row": name, "variant": variant, "sd": with_sd, "config": settings.config,
+               "map": scored["map"], "coco_ap50": scored["coco_ap50"],
+               "ap": {c: v["ap"] for c, v in scored["classes"].items()}, "paper_map": PAPER_MAP[name],
+               "iterations": per_epoch * EPOCHS, "train_scenes": train_scenes, "test_scenes": test_scenes,
+               "sd_per_class": sd_per_class if with_sd else 0, "tile": tile, "checkpoint": str(model)}
+        write_text_atomic(done, json.dumps(row, indent=1))
+        results.append(row)
+    return results
+
+
+def format_table(rows: list[dict]) -> str:
+    def f(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = ["| row | config | SD | mAP@0.5 (ours) | warning | prohibitory | mandatory | paper mAP |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['row']} | {r['config']} | {'yes' if r['sd'] else 'no'} | {f(r['map'])} | "
+                     f"{f(r['ap'].get('warning'))} | {f(r['ap'].get('prohibitory'))} | "
+                     f"{f(r['ap'].get('mandatory'))} | {r['paper_map']:.3f} |")
+    if rows:
+        r = rows[0]
+        lines.append(f"\nEach row: {r['iterations']} iterations from scratch, {r['tile']} px crops, trained on "
+                     f"scenes {r['train_scenes']}, tested on held-out scenes {r['test_scenes']}.")
+    return "\n".join(lines)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", required=True, metavar="DIR", help="one run folder per row, the tables")
+    parser.add_argument("--train", default="ci:1-8", metavar="PRESET:SEEDS", help="training scenes")
+    parser.add_argument("--test", default="ci:100-102", metavar="PRESET:SEEDS", help="held-out test scenes")
+    parser.add_argument("--sd", type=int, default=400, metavar="N", help="data synthesis: signs per class")
+    parser.add_argument("--depth", type=int, default=18, choices=(18, 50, 101))
+    parser.add_argument("--tile", type=int, default=256, help="training crop size")
+    parser.add_argument("--iterations", type=int, default=1200, help="iterations per row")
+    parser.add_argument("--lr", type=float, default=0.01)
+    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--rows", nargs="*", metavar="ROW", help="only these rows (e.g. Faster +BL)")
+
+
+def run(args) -> int:
+    rows = run_ablation(Path(args.out), args.train, args.test, args.sd, args.depth, args.tile, args.iterations,
+                        args.lr, threads=args.threads, rows=args.rows)
+    table = format_table(rows)
+    print(table)
+    write_text_atomic(Path(args.out) / "table.md", table + "\n")
+    write_text_atomic(Path(args.out) / "table.json", json.dumps(rows, indent=1))
+    print(f"-> {Path(args.out) / 'table.md'}")
+    return 0
