@@ -92,3 +92,24 @@ def test_a_run_of_another_configuration_is_not_resumed_into(tmp_path):
           tmp_path, progress=False)
     with pytest.raises(InputError, match="another configuration"):
         train(TrainSettings(config="bl-r18", tile=96, max_iterations=1), tiles, tmp_path, progress=False)
+
+
+@pytest.mark.parametrize("clip", [1.0, None])
+def test_gradient_clipping_bounds_the_first_step(tmp_path, clip):
+    from training.detector.model import build_detector
+
+    torch.set_num_threads(2)
+    tiles = PaintedTiles(n=2, size=96)
+    settings = TrainSettings(config="faster-r18", tile=96, lr=0.5, warmup_iterations=1, weight_decay=0.0,
+                             max_iterations=1, lr_steps=(), half_checkpoint=False, grad_clip=clip)
+    torch.manual_seed(settings.seed)   # the initial weights train() starts from
+    start = build_detector("faster", 18, tile=96).state_dict()
+    after = torch.load(train(settings, tiles, tmp_path, progress=False), weights_only=True)["state_dict"]
+    step = torch.sqrt(sum(((after[k].double() - start[k].double()) ** 2).sum() for k in start
+                          if start[k].is_floating_point()))
+    # SGD's first step is lr times the (clipped) gradient: at most lr * clip long (to float32's
+    # rounding over millions of weights).
+    if clip is not None:
+        assert 0.45 * clip < float(step) <= 0.5 * clip * 1.01
+    else:
+        assert float(step) > 0.5   # an unclipped gradient from scratch is longer than 1

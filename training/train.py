@@ -41,6 +41,9 @@ class TrainSettings:
     checkpoint_every: int = 200         # iterations
     max_iterations: int | None = None   # stop early (tiny test runs)
     half_checkpoint: bool = True        # store model.pt in float16 (half the size)
+    # Gradient norm clipping (Libra R-CNN's configuration clips at 35): from scratch at a rate of
+    # 0.01 the R-CNN classifier can otherwise blow up in one bad batch.
+    grad_clip: float | None = 35.0
     imagenet_state_dict: str | None = None
     extra: dict = field(default_factory=dict)
 
@@ -166,6 +169,8 @@ def train(settings: TrainSettings, dataset, out_dir, progress: bool = True, resu
                                          f"({ {k2: float(v.detach()) for k2, v in losses.items()} }); lower --lr")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if settings.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
             optimizer.step()
             scheduler.step()
             iteration += 1
@@ -212,6 +217,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
     parser.add_argument("--max-iterations", type=int, default=None)
+    parser.add_argument("--grad-clip", type=float, default=d.grad_clip, metavar="NORM",
+                        help=f"clip the gradient norm at this (default {d.grad_clip}; 0: no clipping)")
     parser.add_argument("--imagenet", metavar="STATE_DICT", help="a local ImageNet ResNet state_dict to start from")
     parser.add_argument("--no-resume", action="store_true", help="start over even if DIR holds last.pt")
 
@@ -223,7 +230,8 @@ def run(args: argparse.Namespace) -> int:
                              lr_steps=tuple(args.lr_steps), batch_size=args.batch_size,
                              warmup_iterations=args.warmup, seed=args.seed, device=args.device,
                              threads=args.threads, checkpoint_every=args.checkpoint_every,
-                             max_iterations=args.max_iterations, imagenet_state_dict=args.imagenet)
+                             max_iterations=args.max_iterations, imagenet_state_dict=args.imagenet,
+                             grad_clip=args.grad_clip or None)
     parse_config(settings.config)
     dataset = dataset_from_specs(args.data, crop=settings.tile, seed=settings.seed, train=True)
     start = time.perf_counter()
