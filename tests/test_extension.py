@@ -106,7 +106,7 @@ def test_register_and_unregister_twice():
 def test_preferences_default_to_the_checkout_venv():
     import addon_utils
 
-    from roadsign_addon.blender.preferences import ADDON_PACKAGE, addon_preferences
+    from roadsign_addon.blender.preferences import ADDON_PACKAGE, addon_preferences, default_checkpoint
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     assert ADDON_PACKAGE == "roadsign_addon"
@@ -116,7 +116,7 @@ def test_preferences_default_to_the_checkout_venv():
         prefs = addon_preferences(bpy.context)
         venv_python = REPO / ".venv" / "bin" / "python"
         assert prefs.detector_python == (str(venv_python) if venv_python.exists() else "")
-        assert prefs.checkpoint == ""
+        assert prefs.checkpoint == default_checkpoint()
     finally:
         addon_utils.disable(ADDON_PACKAGE, default_set=True, handle_error=None)
     assert addon_preferences(bpy.context) is None
@@ -179,6 +179,16 @@ INSTALL_SCRIPT = textwrap.dedent("""
                   scipy=scipy.__file__, scipy_version=scipy.__version__, numpy=numpy.__file__,
                   numpy_version=numpy.__version__, nearest=int(tree.query([0.9, 0.1, 0.0])[1]),
                   keypoints=len(keypoints))
+    # Detect & Embed from the installed add-on, in a scene of its own, through the detector worker.
+    venv_python, checkpoint, scene_dir = sys.argv[4:7]
+    prefs = bpy.context.preferences.addons[module].preferences
+    prefs.detector_python, prefs.checkpoint = venv_python, checkpoint
+    city = bpy.data.scenes.new("city")
+    job = city.roadsign_job
+    job.photos_dir, job.pose_file, job.tiles_dir = scene_dir + "/photos", scene_dir + "/cameras.xml", scene_dir + "/mesh"
+    with bpy.context.temp_override(scene=city):
+        result["detect_embed"] = sorted(bpy.ops.roadsign.detect_embed())
+    result["placed"] = len([o for o in city.objects if o.get("roadsign_id")])
     with open(out, "w") as f:
         json.dump(result, f)
 """)
@@ -186,7 +196,9 @@ INSTALL_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 @pytest.mark.registry
-def test_linux_zip_installs_into_blender_and_runs_on_bundled_wheels(tmp_path):
+def test_linux_zip_installs_into_blender_and_runs_on_bundled_wheels(tmp_path, ci_scene):
+    from tests.truth_detector import save_truth_checkpoint
+
     templates_in_repo = (REPO / "templates.blend").is_file()
     zips = extension_build.build_extension(tmp_path / "dist", ["linux-x64"], stage_dir=tmp_path / "stage")
     assert [z.name for z in zips] == ["roadsign-0.1.0-linux_x64.zip"]
@@ -214,9 +226,13 @@ def test_linux_zip_installs_into_blender_and_runs_on_bundled_wheels(tmp_path):
     script.write_text(INSTALL_SCRIPT, encoding="utf-8")
     out = tmp_path / "result.json"
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(user), "PYTHONPATH": str(blender_site)}
+    checkpoint = tmp_path / "truth.pt"
+    save_truth_checkpoint(ci_scene, checkpoint)
+    # The worker starts in this folder: the test detector's module (tests/) imports from there.
     completed = subprocess.run(
-        [sys.executable, "-S", str(script), str(zips[0]), str(write_metadata(tmp_path)), str(out)],
-        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        [sys.executable, "-S", str(script), str(zips[0]), str(write_metadata(tmp_path)), str(out),
+         sys.executable, str(checkpoint), str(ci_scene)],
+        env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert completed.returncode == 0, completed.stdout + completed.stderr
     result = json.loads(out.read_text())
 
@@ -229,6 +245,7 @@ def test_linux_zip_installs_into_blender_and_runs_on_bundled_wheels(tmp_path):
                                    if templates_in_repo else None)
     assert result["operator"] == ["FINISHED"]
     assert result["crs"] == "EPSG:32632" and result["origin"] == METADATA_ORIGIN
+    assert result["detect_embed"] == ["FINISHED"] and result["placed"] == 8
 
     wheels_site = extensions / ".local" / "lib" / "python3.11" / "site-packages"
     assert Path(result["cv2"]).is_relative_to(wheels_site) and result["cv2_version"] == "4.11.0"
