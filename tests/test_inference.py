@@ -212,3 +212,22 @@ def test_cuda_gives_the_same_boxes_as_the_cpu(painted):
     model = toy_detector.colour_blob_detector().to("cuda")
     dets = detect_image(model, _rgb(painted), settings=SMALL_TILES, device="cuda")
     assert _by_box(dets) == _by_box([{"class": c, "box": b} for c, b in EXPECTED])
+
+
+def test_merging_in_small_chunks_keeps_exactly_what_one_pass_keeps(monkeypatch):
+    import training.inference as inference
+
+    g = torch.Generator().manual_seed(3)
+    n = 600
+    xy = torch.rand(n, 2, generator=g, dtype=torch.float64) * 400
+    wh = 8 + torch.rand(n, 2, generator=g, dtype=torch.float64) * 30
+    boxes = torch.cat([xy, xy + wh], dim=1)
+    labels = torch.randint(1, 4, (n,), generator=g)
+    scores = torch.rand(n, generator=g, dtype=torch.float64)
+    tiles = torch.randint(0, 6, (n,), generator=g)
+    cut = torch.rand(n, generator=g) < 0.4
+    whole = merge_tile_boxes(boxes, labels, scores, tiles, cut)
+    monkeypatch.setattr(inference, "MERGE_PAIRS_PER_CHUNK", 7)
+    chunked = merge_tile_boxes(boxes, labels, scores, tiles, cut)
+    assert chunked.tolist() == whole.tolist()
+    assert 0 < len(whole) < n

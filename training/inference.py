@@ -111,6 +111,9 @@ def resolve_device(name: str) -> str:
     return name
 
 
+MERGE_PAIRS_PER_CHUNK = 1 << 20   # cut x whole box pairs compared at once (a few tens of MB)
+
+
 def merge_tile_boxes(boxes, labels, scores, tiles, cut, nms_iou: float = 0.5, covered: float = 0.5):
     """Indices of the boxes to keep, best score first.
 
@@ -123,16 +126,24 @@ def merge_tile_boxes(boxes, labels, scores, tiles, cut, nms_iou: float = 0.5, co
     from torchvision.ops import batched_nms
 
     keep = torch.ones(len(boxes), dtype=torch.bool)
-    if cut.any() and (~cut).any():
-        c, w = boxes[cut], boxes[~cut]                                      # [C, 4], [U, 4]
-        lo = torch.maximum(c[:, None, :2], w[None, :, :2])
-        hi = torch.minimum(c[:, None, 2:], w[None, :, 2:])
-        inter = (hi - lo).clamp(min=0).prod(dim=2)                          # [C, U]
-        area = (c[:, 2:] - c[:, :2]).clamp(min=1e-9).prod(dim=1)            # [C]
-        seen_whole = ((inter / area[:, None] >= covered)
-                      & (labels[cut][:, None] == labels[~cut][None, :])
-                      & (tiles[cut][:, None] != tiles[~cut][None, :]))
-        keep[cut] = ~seen_whole.any(dim=1)
+    # Class by class, and the cut boxes in chunks, so the pairwise tables stay small however many
+    # boxes a big photo at a low score threshold gives.
+    for label in torch.unique(labels[cut]).tolist():
+        ci = torch.nonzero(cut & (labels == label)).flatten()
+        wi = torch.nonzero(~cut & (labels == label)).flatten()
+        if len(wi) == 0:
+            continue
+        w, w_tiles = boxes[wi], tiles[wi]                                   # [U, 4], [U]
+        rows = max(1, MERGE_PAIRS_PER_CHUNK // len(wi))
+        for first in range(0, len(ci), rows):
+            part = ci[first:first + rows]
+            c = boxes[part]                                                 # [C, 4]
+            lo = torch.maximum(c[:, None, :2], w[None, :, :2])
+            hi = torch.minimum(c[:, None, 2:], w[None, :, 2:])
+            inter = (hi - lo).clamp(min=0).prod(dim=2)                      # [C, U]
+            area = (c[:, 2:] - c[:, :2]).clamp(min=1e-9).prod(dim=1)        # [C]
+            seen_whole = (inter / area[:, None] >= covered) & (tiles[part][:, None] != w_tiles[None, :])
+            keep[part] = ~seen_whole.any(dim=1)
     idx = torch.nonzero(keep).flatten()
     kept = batched_nms(boxes[idx], scores[idx], labels[idx], nms_iou)      # sorted by score
     return idx[kept]
