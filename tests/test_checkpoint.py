@@ -35,7 +35,7 @@ def test_checkpoint_is_plain_data_and_rebuilds_the_trained_weights(tmp_path):
     save_detector(path, model, COLOUR, {"seconds_per_tile": 0.0})
 
     raw = torch.load(path, weights_only=True)
-    assert raw["format"] == "roadsign-detector" and raw["version"] == 1
+    assert raw["format"] == "roadsign-detector" and raw["version"] == 2 and "int8_scales" not in raw
     assert raw["config"] == {"builder": COLOUR, "kwargs": {"seconds_per_tile": 0.0}}
     assert raw["classes"] == list(SIGN_CLASSES)
     assert sorted(raw["state_dict"]) == ["colour.bias", "colour.weight"]
@@ -143,11 +143,41 @@ def test_unknown_and_unregistered_builders_are_refused(tmp_path):
         load_detector(path)
 
 
+def test_large_matrices_stored_as_int8_with_row_scales_load_back_close(tmp_path):
+    model = toy_detector.tiny_faster_rcnn(num_classes=4, image_size=64)
+    original = model.state_dict()
+    big = [k for k, v in original.items() if v.dim() == 2 and v.numel() >= 4096]
+    assert big   # the box head's layers
+    half, small = tmp_path / "half.pt", tmp_path / "int8.pt"
+    save_detector(half, model, TINY, {"num_classes": 4, "image_size": 64}, half=True)
+    save_detector(small, model, TINY, {"num_classes": 4, "image_size": 64}, half=True, int8_min_weights=4096)
+    raw = torch.load(small, weights_only=True)
+    assert sorted(raw["int8_scales"]) == sorted(big)
+    assert all(raw["state_dict"][k].dtype == torch.int8 for k in big)
+    assert small.stat().st_size < half.stat().st_size
+    ckpt = read_checkpoint(small)
+    for k in big:
+        w, back = original[k], ckpt.state_dict[k]
+        assert back.dtype == torch.float32
+        # Per row, rounding to 1/254 of the row's range (and the scale's float16 rounding).
+        step = w.abs().amax(dim=1, keepdim=True) / 127
+        assert float(((back - w).abs() / step).max()) <= 0.5 + 1e-2
+    det = load_detector(small, "cpu")
+    image = torch.rand(3, 64, 64, generator=torch.Generator().manual_seed(0))
+    assert len(det.model([image])[0]["boxes"]) == len(model.eval()([image])[0]["boxes"])
+    # A scale that does not fit its matrix is a clear error.
+    data = torch.load(small, weights_only=True)
+    data["int8_scales"][big[0]] = torch.ones(3, dtype=torch.float16)
+    torch.save(data, small)
+    with pytest.raises(InputError, match="int8_scales"):
+        read_checkpoint(small)
+
+
 def test_newer_versions_and_foreign_classes_are_refused(tmp_path):
     path = tmp_path / "colour.pt"
     save_detector(path, toy_detector.colour_blob_detector(), COLOUR)
-    _rewrite(path, version=2)
-    with pytest.raises(InputError, match="version: version 2 is not one this roadsign reads"):
+    _rewrite(path, version=3)
+    with pytest.raises(InputError, match="version: version 3 is not one this roadsign reads"):
         read_checkpoint(path)
     _rewrite(path, version=1, classes=["warning", "stop"])
     with pytest.raises(InputError, match="classes: .*'stop'"):

@@ -6,7 +6,12 @@ A checkpoint is a plain dict, readable with ``torch.load(path, weights_only=True
      "config": {"builder": "<name>", "kwargs": {...}},       # JSON-like values only
      "classes": ["warning", "prohibitory", "mandatory"],      # label k + 1 is classes[k]
      "state_dict_dtype": "float32" | "float16",
-     "state_dict": {"<parameter name>": Tensor, ...}}
+     "state_dict": {"<parameter name>": Tensor, ...},
+     "int8_scales": {"<parameter name>": Tensor[rows], ...}}   # version 2, optional
+
+``int8_scales`` names the large weight matrices stored as int8 with one float16 scale per row
+(weight = int8 * scale): the R-CNN box head's first layer alone is 12.8 million weights, and
+this keeps a ResNet-18 detector under 50 MB at no measurable cost in accuracy.
 
 Nothing in it is a pickled Python object, so loading a file from elsewhere cannot run code.
 The builder is found by name in a registry. A name written ``"package.module:function"`` is
@@ -28,7 +33,7 @@ from roadsign_addon.core.errors import InputError
 from roadsign_addon.core.templates import SIGN_CLASSES
 
 FORMAT = "roadsign-detector"
-VERSION = 1
+VERSION = 2
 
 Builder = Callable[..., Any]   # (**kwargs) -> torch.nn.Module
 _BUILDERS: dict[str, Builder] = {}
@@ -116,25 +121,34 @@ def _check_classes(classes, path: str | None) -> tuple[str, ...]:
 
 
 def save_detector(path: str | os.PathLike, model, builder_name: str, kwargs: dict | None = None,
-                  classes=SIGN_CLASSES, half: bool = False) -> None:
+                  classes=SIGN_CLASSES, half: bool = False, int8_min_weights: int | None = None) -> None:
     """Write ``model``'s weights with the recipe that rebuilds it: ``builder_name(**kwargs)``.
 
     ``half`` stores floating-point weights as float16 (half the file; the loader restores
-    float32). The file is written whole or not at all.
+    float32); ``int8_min_weights`` stores every 2-D weight matrix of at least that many weights
+    as int8 with a scale per row (a quarter of float32). The file is written whole or not at all.
     """
     import torch
 
     builder(builder_name)  # refuse now a name no process could rebuild
     config = {"builder": builder_name, "kwargs": _plain_config(dict(kwargs or {}))}
     classes = list(_check_classes(classes, None))
-    state = {}
+    state, scales = {}, {}
     for name, t in model.state_dict().items():
         t = t.detach().to("cpu")
+        if int8_min_weights and t.is_floating_point() and t.dim() == 2 and t.numel() >= int8_min_weights:
+            # Symmetric per row: the largest weight of each row maps to 127.
+            scale = (t.abs().amax(dim=1).float() / 127.0).clamp(min=1e-12).to(torch.float16).float()
+            state[name] = torch.round(t.float() / scale[:, None]).clamp(-127, 127).to(torch.int8)
+            scales[name] = scale.to(torch.float16)
+            continue
         if half and t.is_floating_point():
             t = t.to(torch.float16)
         state[name] = t.clone()   # a compact copy: a view would save its whole storage
     payload = {"format": FORMAT, "version": VERSION, "config": config, "classes": classes,
                "state_dict_dtype": "float16" if half else "float32", "state_dict": state}
+    if scales:
+        payload["int8_scales"] = scales
     problem = _not_plain(payload, "checkpoint")
     if problem:
         raise ValueError(f"checkpoint would not load with weights_only=True: {problem}")
@@ -212,6 +226,13 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         raise InputError(path, "state_dict", "expected a dict of parameter names to tensors")
     if data.get("state_dict_dtype") == "float16":
         state = {k: v.float() if v.dtype == torch.float16 else v for k, v in state.items()}
+    scales = data.get("int8_scales", {})
+    if not (isinstance(scales, dict) and all(
+            k in state and isinstance(v, torch.Tensor) and state[k].dtype == torch.int8 and state[k].dim() == 2
+            and v.shape == state[k].shape[:1] for k, v in scales.items())):
+        raise InputError(path, "int8_scales", "expected one scale per row of each int8 weight matrix it names")
+    for k, v in scales.items():
+        state[k] = state[k].float() * v.float()[:, None]
     return Checkpoint(path, config["builder"], dict(config.get("kwargs", {})), classes, state)
 
 
