@@ -101,7 +101,8 @@ def test_gradient_clipping_bounds_the_first_step(tmp_path, clip):
     torch.set_num_threads(2)
     tiles = PaintedTiles(n=2, size=96)
     settings = TrainSettings(config="faster-r18", tile=96, lr=0.5, warmup_iterations=1, weight_decay=0.0,
-                             max_iterations=1, lr_steps=(), half_checkpoint=False, grad_clip=clip)
+                             max_iterations=1, lr_steps=(), half_checkpoint=False, grad_clip=clip,
+                             int8_min_weights=None)
     torch.manual_seed(settings.seed)   # the initial weights train() starts from
     start = build_detector("faster", 18, tile=96).state_dict()
     after = torch.load(train(settings, tiles, tmp_path, progress=False), weights_only=True)["state_dict"]

@@ -44,6 +44,8 @@ class TrainSettings:
     # Gradient norm clipping (Libra R-CNN's configuration clips at 35): from scratch at a rate of
     # 0.01 the R-CNN classifier can otherwise blow up in one bad batch.
     grad_clip: float | None = 35.0
+    # model.pt stores weight matrices of at least this many weights as int8 (see checkpoint).
+    int8_min_weights: int | None = 1_000_000
     imagenet_state_dict: str | None = None
     extra: dict = field(default_factory=dict)
 
@@ -188,7 +190,8 @@ def train(settings: TrainSettings, dataset, out_dir, progress: bool = True, resu
     save_state(epoch, iteration)
     bar.close()
     final = out / "model.pt"
-    save_detector(final, model, "training.detector.model:build_detector", kwargs, half=settings.half_checkpoint)
+    save_detector(final, model, "training.detector.model:build_detector", kwargs, half=settings.half_checkpoint,
+                  int8_min_weights=settings.int8_min_weights)
     return final
 
 
@@ -217,6 +220,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
     parser.add_argument("--max-iterations", type=int, default=None)
+    parser.add_argument("--int8-min-weights", type=int, default=d.int8_min_weights, metavar="N",
+                        help="model.pt keeps weight matrices of N weights or more as int8 with per-row "
+                             f"scales (default {d.int8_min_weights}; 0: float16 throughout)")
     parser.add_argument("--grad-clip", type=float, default=d.grad_clip, metavar="NORM",
                         help=f"clip the gradient norm at this (default {d.grad_clip}; 0: no clipping)")
     parser.add_argument("--imagenet", metavar="STATE_DICT", help="a local ImageNet ResNet state_dict to start from")
@@ -231,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
                              warmup_iterations=args.warmup, seed=args.seed, device=args.device,
                              threads=args.threads, checkpoint_every=args.checkpoint_every,
                              max_iterations=args.max_iterations, imagenet_state_dict=args.imagenet,
-                             grad_clip=args.grad_clip or None)
+                             grad_clip=args.grad_clip or None, int8_min_weights=args.int8_min_weights or None)
     parse_config(settings.config)
     dataset = dataset_from_specs(args.data, crop=settings.tile, seed=settings.seed, train=True)
     start = time.perf_counter()
