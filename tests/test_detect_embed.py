@@ -169,6 +169,22 @@ def test_a_killed_worker_is_one_error_and_the_scene_is_unchanged(scene, files):
     assert snapshot() == before
 
 
+def test_an_unexpected_failure_is_one_error_stops_the_worker_and_leaves_the_scene(scene, files, monkeypatch):
+    before, reports = snapshot(), Reports()
+    run = modal_run(scene, files / "truth-slow.pt", reports)
+    tick_until(run, lambda job: job.fraction > 0.2)
+    worker = run.job.worker
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(run.job, "step", broken)
+    assert run.handle(bpy.context, 'TIMER') == {'CANCELLED'}
+    assert reports == [({'ERROR'}, "Detect & Embed failed: RuntimeError: disk on fire")]
+    assert worker._proc.wait(timeout=30) is not None
+    assert snapshot() == before
+
+
 def test_the_operator_is_one_undo_step(scene, files):
     bpy.ops.ed.undo_push(message="before Detect & Embed")
     before = snapshot(local_only=True)

@@ -129,6 +129,11 @@ class ModalRun:
         except InterruptedError:
             self.end()
             return {'CANCELLED'}
+        except Exception as error:   # a bug, not bad input: still one message, the worker stopped
+            self.job.cancel()
+            self.end()
+            self.report({'ERROR'}, f"Detect & Embed failed: {type(error).__name__}: {error}")
+            return {'CANCELLED'}
         return {'FINISHED'}
 
     def _show(self) -> None:
