@@ -104,23 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
     export_inventory.add_arguments(p)
     p.set_defaults(func=export_inventory.run)
 
-    p = sub.add_parser("train", help="train a detector variant (the paper's schedule by default)")
-    _optional_arguments("training.train", p)
-
-    p = sub.add_parser("synth-data", help="data synthesis: paste rendered CAD signs on scene backgrounds")
-    _optional_arguments("training.data.synthesis", p)
-
-    p = sub.add_parser("detect", help="run the detector over whole photos, tiled, into DET.json")
-    _optional_arguments("training.inference", p)
-
-    p = sub.add_parser("evaluate", help="VOC all-point AP@0.5 per class and mAP of detections (JSON)")
-    _optional_arguments("training.evaluation", p)
-
-    p = sub.add_parser("ablation", help="the paper's Table 2 on our data: train and score every row")
-    _optional_arguments("training.ablation", p)
-
-    p = sub.add_parser("evaluate-scenes", help="a checkpoint's AP on held-out synthetic scenes (rendered, cached)")
-    _optional_arguments("training.heldout", p)
+    # Subcommands whose arguments and run() live in a module of ``training``.
+    for name, module, help_text in (
+            ("train", "train", "train a detector variant (the paper's schedule by default)"),
+            ("synth-data", "data.synthesis", "data synthesis: paste rendered CAD signs on scene backgrounds"),
+            ("detect", "inference", "run the detector over whole photos, tiled, into DET.json"),
+            ("evaluate", "evaluation", "VOC all-point AP@0.5 per class and mAP of detections (JSON)"),
+            ("ablation", "ablation", "the paper's Table 2 on our data: train and score every row"),
+            ("evaluate-scenes", "heldout", "a checkpoint's AP on held-out synthetic scenes (rendered, cached)")):
+        _optional_arguments(f"training.{module}", sub.add_parser(name, help=help_text))
 
     p = sub.add_parser("bench", help="benchmarks: each prints a table and writes JSON")
     benches = p.add_subparsers(dest="bench", required=True, metavar="BENCHMARK")
@@ -131,12 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
             ("e2e", "e2e", "Detect & Embed with the real detector on a synthetic scene, against its truth")):
         _optional_arguments(f"training.bench.{module}", benches.add_parser(name, help=help_text))
 
-    p = sub.add_parser("demo", help="the main job end to end on the synthetic demo city: before / after "
-                                    "renders, out.blend, inventory, errors against the truth")
-    _optional_arguments("training.demo", p)
-
-    p = sub.add_parser("synth-scene", help="render a synthetic oblique city with ground truth")
-    _optional_arguments("training.synth_city", p)
+    for name, module, help_text in (
+            ("demo", "demo", "the main job end to end on the synthetic demo city: before / after renders, "
+                             "out.blend, inventory, errors against the truth"),
+            ("synth-scene", "synth_city", "render a synthetic oblique city with ground truth")):
+        _optional_arguments(f"training.{module}", sub.add_parser(name, help=help_text))
     return parser
 
 

@@ -15,8 +15,6 @@ from roadsign_addon.core import templates as catalogue
 from tests.truth_detector import save_truth_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
-# ``roadsign`` runs from the checkout: outside it the editable install finds ``roadsign_addon``
-# as a namespace package without its ``__init__`` (batch.py, a script, finds its package itself).
 pytest.importorskip("bpy")
 if not catalogue.TEMPLATES_BLEND.is_file():
     pytest.skip("templates.blend has not been built", allow_module_level=True)
