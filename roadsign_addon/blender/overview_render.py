@@ -60,8 +60,7 @@ def light_scene(scene: bpy.types.Scene, sun_elevation_deg: float = 50.0, sun_azi
         sun.rotation_mode = 'QUATERNION'
         sun.rotation_quaternion = (-towards).to_track_quat('-Z', 'Y')
     if scene.world is None:
-        world = bpy.data.worlds.new(VIEW_SUN)
-        world.use_nodes = True
+        world = bpy.data.worlds.new(VIEW_SUN)   # Blender 5 gives a new world its node tree
         bg = world.node_tree.nodes["Background"]
         bg.inputs["Color"].default_value = (0.62, 0.72, 0.86, 1.0)
         bg.inputs["Strength"].default_value = 0.8
