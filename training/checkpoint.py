@@ -120,6 +120,20 @@ def _check_classes(classes, path: str | None) -> tuple[str, ...]:
     return tuple(classes)
 
 
+def given_or_default_checkpoint(given: str | None) -> str:
+    """``given``, or the project's embedded default weights (``training/weights/default.pt`` of
+    the checkout); an InputError naming ``--checkpoint`` when neither is there."""
+    if given:
+        return os.fspath(given)
+    from roadsign_addon.blender.preferences import DEFAULT_CHECKPOINT, default_checkpoint
+
+    found = default_checkpoint()
+    if not found:
+        raise InputError(None, "--checkpoint", f"the embedded default weights ({DEFAULT_CHECKPOINT}) are missing; "
+                                               "give --checkpoint")
+    return found
+
+
 def save_detector(path: str | os.PathLike, model, builder_name: str, kwargs: dict | None = None,
                   classes=SIGN_CLASSES, half: bool = False, int8_min_weights: int | None = None) -> None:
     """Write ``model``'s weights with the recipe that rebuilds it: ``builder_name(**kwargs)``.

@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-from roadsign_addon.core.errors import InputError
 from roadsign_addon.core.files import write_text_atomic
 
 DEMO_PRESET, DEMO_SEED = "ci", 0
@@ -159,15 +157,9 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    checkpoint = args.checkpoint
-    if checkpoint is None:
-        from roadsign_addon.blender.preferences import default_checkpoint
+    from .checkpoint import given_or_default_checkpoint
 
-        checkpoint = default_checkpoint()
-        if not checkpoint:
-            raise InputError(None, "--checkpoint", "the embedded default weights (training/weights/default.pt) "
-                                                   "are missing; give --checkpoint")
-    python = args.python or sys.executable
-    summary = run_demo(Path(args.out), os.fspath(checkpoint), python, samples=args.samples)
+    checkpoint = given_or_default_checkpoint(args.checkpoint)
+    summary = run_demo(Path(args.out), checkpoint, args.python or sys.executable, samples=args.samples)
     print(format_summary(summary))
     return 0

@@ -18,8 +18,8 @@ from pathlib import Path
 from roadsign_addon.core.errors import InputError
 from roadsign_addon.core.files import write_text_atomic
 
-MIN_VISIBLE = 0.5
-MIN_BOX_PX = 8.0
+from .bench.scoring import MIN_BOX_PX, MIN_VISIBLE_FRACTION
+
 SCORE_THRESHOLD = 0.05
 
 
@@ -66,12 +66,12 @@ def evaluate_on_scenes(checkpoint, preset: str, seeds, device: str = "cpu", tile
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "pooled.json"
         path.write_text(json.dumps(coco))
-        truth, _ = read_coco_ground_truth(path, None, MIN_VISIBLE, MIN_BOX_PX)
+        truth, _ = read_coco_ground_truth(path, None, MIN_VISIBLE_FRACTION, MIN_BOX_PX)
         result = evaluate_detections(detections, truth)
-        result["coco_ap50"] = coco_ap50(detections, path, None, MIN_VISIBLE, MIN_BOX_PX)
+        result["coco_ap50"] = coco_ap50(detections, path, None, MIN_VISIBLE_FRACTION, MIN_BOX_PX)
     result["setup"] = {"checkpoint": os.fspath(checkpoint), "preset": preset, "seeds": list(seeds),
                        "photos": len(coco["images"]), "tile": tile, "score_threshold": SCORE_THRESHOLD,
-                       "min_visible": MIN_VISIBLE, "min_box_px": MIN_BOX_PX,
+                       "min_visible": MIN_VISIBLE_FRACTION, "min_box_px": MIN_BOX_PX,
                        "seconds_per_photo_median": float(sorted(seconds)[len(seconds) // 2]) if seconds else None}
     return result
 

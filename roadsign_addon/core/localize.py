@@ -77,8 +77,9 @@ class _ViewData:
 Progress = Callable[[int, int, str], bool]
 
 
-def load_photo(path) -> np.ndarray:
-    """An RGB uint8 photo; an InputError naming the file when it cannot be decoded."""
+def load_photo(path, bgr: bool = False) -> np.ndarray:
+    """An RGB (or, with ``bgr``, OpenCV's BGR) uint8 photo; an InputError naming the file when it
+    cannot be decoded."""
     import cv2
 
     from .errors import InputError
@@ -86,7 +87,7 @@ def load_photo(path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, None, "cannot read the photo (missing, unreadable or not an image)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def locate_signs(poses: PoseSet, photos_dir, detections: list[Detection],
@@ -147,9 +148,7 @@ def _read_views(path, cam: Camera, boxes, settings: LocateSettings) -> dict[int,
 
     from .errors import InputError
 
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(path, None, "cannot read the photo (missing, unreadable or not an image)")
+    bgr = load_photo(path, bgr=True)
     h, w = bgr.shape[:2]
     if (w, h) != (cam.width, cam.height):
         raise InputError(path, None, f"photo is {w}x{h} px but the pose file says {cam.width}x{cam.height}")

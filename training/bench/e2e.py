@@ -19,8 +19,7 @@ from pathlib import Path
 
 from roadsign_addon.core.files import write_text_atomic
 
-from .localization import MIN_BOX_PX, MIN_VISIBLE_FRACTION
-from .scoring import sign_errors
+from .scoring import clearly_visible, sign_errors
 
 TARGETS = {"recall": 0.95, "precision": 0.95, "centre_median_cm": 5.0, "centre_p95_cm": 15.0,
            "orientation_median_deg": 3.0, "orientation_p95_deg": 10.0, "size_accuracy": 0.95}
@@ -31,8 +30,7 @@ def findable_signs(truth: dict) -> list[int]:
     seen: dict[int, set] = {}
     for photo in truth["photos"]:
         for b in photo["boxes"]:
-            x1, y1, x2, y2 = b["box"]
-            if b["visible_fraction"] >= MIN_VISIBLE_FRACTION and min(x2 - x1, y2 - y1) >= MIN_BOX_PX:
+            if clearly_visible(b):
                 seen.setdefault(int(b["sign"]), set()).add(photo["file"])
     return sorted(i for i, photos in seen.items() if len(photos) >= 2)
 
@@ -156,13 +154,9 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from roadsign_addon.core.errors import InputError
 
-    checkpoint = args.checkpoint
-    if checkpoint is None:
-        from roadsign_addon.blender.preferences import default_checkpoint
+    from ..checkpoint import given_or_default_checkpoint
 
-        checkpoint = default_checkpoint()
-        if not checkpoint:
-            raise InputError(None, "--checkpoint", "the embedded default weights are missing; give --checkpoint")
+    checkpoint = given_or_default_checkpoint(args.checkpoint)
     if not (Path(args.scene) / "ground_truth.json").is_file():
         raise InputError(args.scene, "ground_truth.json", "not a rendered synthetic scene folder")
     r = run_benchmark(Path(args.scene), checkpoint, args.python, args.score_threshold, args.tile, args.device)

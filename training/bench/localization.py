@@ -18,11 +18,8 @@ from roadsign_addon.core.localize import LocateSettings, load_photo, locate_sign
 from roadsign_addon.core.matching import epipolar_mask, extract_features, ratio_matches
 from roadsign_addon.core.poses import photo_path, read_poses
 
-from .scoring import MATCH_RADIUS_M, sign_errors
+from .scoring import MATCH_RADIUS_M, clearly_visible, sign_errors
 
-# Boxes a detector can be expected to report: most of the plate visible, not a sliver.
-MIN_VISIBLE_FRACTION = 0.5
-MIN_BOX_PX = 8
 
 
 def stand_in_detections(truth: dict, poses, jitter_px: float, drop: float, seed: int):
@@ -32,8 +29,7 @@ def stand_in_detections(truth: dict, poses, jitter_px: float, drop: float, seed:
     for photo in truth["photos"]:
         cam = poses.camera(photo["file"])
         for b in photo["boxes"]:
-            x1, y1, x2, y2 = b["box"]
-            if b["visible_fraction"] < MIN_VISIBLE_FRACTION or min(x2 - x1, y2 - y1) < MIN_BOX_PX:
+            if not clearly_visible(b):
                 continue
             if rng.random() < drop:
                 continue

@@ -10,6 +10,18 @@ from __future__ import annotations
 import numpy as np
 
 MATCH_RADIUS_M = 0.5
+# A box a detector can be expected to report: most of the plate visible, not a sliver. The
+# benchmarks stand in for a detector with these boxes, count findable signs by them, and the
+# held-out evaluation counts the others as difficult.
+MIN_VISIBLE_FRACTION = 0.5
+MIN_BOX_PX = 8.0
+
+
+def clearly_visible(box: dict) -> bool:
+    """Whether a ground-truth box entry (``box`` [x1, y1, x2, y2], ``visible_fraction``) is one a
+    detector can be expected to report."""
+    x1, y1, x2, y2 = box["box"]
+    return box["visible_fraction"] >= MIN_VISIBLE_FRACTION and min(x2 - x1, y2 - y1) >= MIN_BOX_PX
 
 
 def match_signs(signs, truth: dict, georef, radius_m: float = MATCH_RADIUS_M) -> list[tuple[int, int, float]]:
