@@ -5,7 +5,8 @@ import numpy as np
 
 from roadsign_addon.core.camera import Camera, look_at
 from roadsign_addon.core.matching import (Features, crop_window, epipolar_mask, extract_features,
-                                          fundamental_matrix, ratio_matches, sampson_distance)
+                                          fundamental_matrices, fundamental_matrix, ratio_matches,
+                                          sampson_distance)
 
 
 def two_cameras():
@@ -30,6 +31,21 @@ def test_true_matches_have_zero_sampson_distance_and_false_ones_do_not():
     mask = epipolar_mask(c1, c2, uv1, shuffled, max_px=2.0)
     assert mask.mean() < 0.2
     assert epipolar_mask(c1, c2, uv1, uv2).all()
+
+
+def test_many_camera_pairs_at_once_give_each_pair_its_own_distances():
+    c1, c2 = two_cameras()
+    c3 = Camera("2.jpg", 1920, 1080, c1.K, [], look_at([40.0, 30.0, 45.0], [0.0, 0.0, 2.0]), [40.0, 30.0, 45.0])
+    firsts, seconds = [c1, c2, c3, c3], [c2, c1, c1, c2]
+    F = fundamental_matrices(firsts, seconds)
+    np.testing.assert_allclose(F, [fundamental_matrix(a, b) for a, b in zip(firsts, seconds)], rtol=1e-12)
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-1, 1, (4, 3)) + [0, 0, 2]
+    u1 = np.array([a.undistort(a.project(x[None]))[0] for a, x in zip(firsts, X)])
+    u2 = np.array([b.undistort(b.project(x[None]))[0] for b, x in zip(seconds, X)]) + [2.0, -1.0]
+    one_by_one = [sampson_distance(F[k], u1[k:k + 1], u2[k:k + 1])[0] for k in range(4)]
+    np.testing.assert_allclose(sampson_distance(F, u1, u2), one_by_one, rtol=1e-12)
+    assert max(one_by_one) > 0.5   # off their epipolar lines, so the comparison means something
 
 
 def test_sampson_distance_is_in_pixels():

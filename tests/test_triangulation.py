@@ -3,7 +3,7 @@
 import numpy as np
 
 from roadsign_addon.core.camera import Camera, look_at
-from roadsign_addon.core.triangulation import intersect_rays, triangulate
+from roadsign_addon.core.triangulation import intersect_ray_sets, intersect_rays, triangulate
 
 SIGN = np.array([12.0, 7.0, 2.2])
 
@@ -108,3 +108,17 @@ def test_parallel_rays_are_reported_not_nan():
     assert hit.reason == "rays are parallel"
     assert np.all(np.isfinite(hit.X))
     assert intersect_rays(origins[:1], dirs[:1]).reason == "fewer than two rays"
+
+
+def test_many_ray_sets_at_once_match_one_at_a_time():
+    rng = np.random.default_rng(4)
+    origins = SIGN + rng.normal(0, 50, (5, 3, 3)) + [0, 0, 60]
+    dirs = (SIGN + rng.normal(0, 0.05, (5, 3, 3))) - origins
+    origins[2], dirs[2] = [[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]], [[0.0, 0, 1]] * 3   # a parallel set
+    X, rms, ok = intersect_ray_sets(origins, dirs)
+    for k in range(5):
+        one = intersect_rays(origins[k], dirs[k])
+        assert ok[k] == (one.reason == "")
+        np.testing.assert_allclose(X[k], one.X, atol=1e-9)
+        assert abs(rms[k] - one.rms_distance_m) < 1e-12
+    assert ok.sum() == 4 and np.all(np.isfinite(X))

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
-from .matching import fundamental_matrix, sampson_distance
-from .triangulation import intersect_rays
+from .matching import fundamental_matrices, sampson_distance
+from .triangulation import intersect_ray_sets, intersect_rays
 
 
 @dataclass(frozen=True)
@@ -73,12 +73,18 @@ class AssociationSettings:
 
 def face_arc_deg(X: np.ndarray, camera_centres: np.ndarray) -> float:
     """The smallest arc of azimuths (degrees) around ``X [3]`` holding every camera ``[N, 3]``."""
-    d = np.asarray(camera_centres, dtype=np.float64).reshape(-1, 3)[:, :2] - np.asarray(X)[:2]
-    az = np.sort(np.degrees(np.arctan2(d[:, 1], d[:, 0])))
-    if len(az) < 2:
-        return 0.0
-    gaps = np.diff(np.append(az, az[0] + 360.0))
-    return float(360.0 - gaps.max())
+    centres = np.asarray(camera_centres, dtype=np.float64).reshape(1, -1, 3)
+    return float(face_arcs_deg(np.asarray(X, dtype=np.float64)[None], centres)[0])
+
+
+def face_arcs_deg(X: np.ndarray, camera_centres: np.ndarray) -> np.ndarray:
+    """``face_arc_deg`` of many points ``X [P, 3]``, each with its cameras ``[P, N, 3]``: ``[P]``."""
+    d = camera_centres[..., :2] - X[:, None, :2]
+    az = np.sort(np.degrees(np.arctan2(d[..., 1], d[..., 0])), axis=1)
+    if az.shape[1] < 2:
+        return np.zeros(len(X))
+    gaps = np.diff(np.concatenate([az, az[:, :1] + 360.0], axis=1), axis=1)
+    return 360.0 - gaps.max(axis=1)
 
 
 def _plate_rms(sign_class: str, cams: list[Camera], boxes: np.ndarray, X: np.ndarray) -> float:
@@ -121,35 +127,26 @@ def associate(cameras: dict[str, Camera], detections: list[Detection],
         rays_o[i], rays_d[i] = o[0], dirs[0]
         undist[i] = cam.undistort(centres[i][None])[0]
 
-    # 1. Proposals from epipolar-consistent same-class pairs in different photos.
-    proposals = []  # (X, seed_a, seed_b)
-    for a_photo in range(len(photos)):
-        for b_photo in range(a_photo + 1, len(photos)):
-            ia = np.flatnonzero(det_photo == a_photo)
-            ib = np.flatnonzero(det_photo == b_photo)
-            if len(ia) == 0 or len(ib) == 0:
-                continue
-            ca, cb = cameras[photos[a_photo]], cameras[photos[b_photo]]
-            F = fundamental_matrix(ca, cb)
-            A, B = np.meshgrid(ia, ib, indexing="ij")
-            A, B = A.ravel(), B.ravel()
-            same = det_class[A] == det_class[B]
-            A, B = A[same], B[same]
-            if len(A) == 0:
-                continue
-            d = sampson_distance(F, undist[A], undist[B])
-            tol = np.maximum(settings.epipolar_min_px, settings.epipolar_fraction * np.minimum(diag[A], diag[B]))
-            ok = d <= tol
-            for a, b in zip(A[ok], B[ok]):
-                hit = intersect_rays(rays_o[[a, b]], rays_d[[a, b]])
-                if hit.reason or face_arc_deg(hit.X, rays_o[[a, b]]) > settings.max_face_arc_deg:
-                    continue
-                proposals.append((hit.X, a, b))
-    if not proposals:
+    # 1. Proposals from epipolar-consistent same-class pairs in different photos, ordered by
+    # photo pair, then by detection (the ranking below breaks its ties by this order).
+    A, B = np.triu_indices(n, k=1)
+    pair = (det_photo[A] != det_photo[B]) & (det_class[A] == det_class[B])
+    A, B = A[pair], B[pair]
+    swap = det_photo[A] > det_photo[B]
+    A, B = np.where(swap, B, A), np.where(swap, A, B)
+    by_pair = np.lexsort((B, A, det_photo[B], det_photo[A]))
+    A, B = A[by_pair], B[by_pair]
+    if len(A) == 0:
         return [], list(range(n))
-
-    X = np.array([p[0] for p in proposals])
-    seeds = np.array([(p[1], p[2]) for p in proposals])
+    photo_pairs, pair_of = np.unique(det_photo[A] * len(photos) + det_photo[B], return_inverse=True)
+    F = fundamental_matrices([cameras[photos[k // len(photos)]] for k in photo_pairs],
+                             [cameras[photos[k % len(photos)]] for k in photo_pairs])
+    d = sampson_distance(F[pair_of], undist[A], undist[B])
+    tol = np.maximum(settings.epipolar_min_px, settings.epipolar_fraction * np.minimum(diag[A], diag[B]))
+    seeds = np.stack([A, B], axis=1)[d <= tol]                              # [pairs, 2]
+    X, _, met = intersect_ray_sets(rays_o[seeds], rays_d[seeds])
+    met &= face_arcs_deg(X, rays_o[seeds]) <= settings.max_face_arc_deg
+    X, seeds = X[met], seeds[met]
     plausible = np.ones(len(X), bool)
     if ground is not None:
         above = X[:, 2] - ground.height_at(X[:, :2])

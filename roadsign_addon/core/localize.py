@@ -25,7 +25,7 @@ from .camera import Camera
 from .grouping import GroupingSettings, group_views, view_directions
 from .inventory import Inventory, Sign, Unlocated
 from .matching import BOX_MARGIN, Features, crop_window, extract_features, match_pair
-from .outline_fit import fit_plate, size_from_boxes
+from .outline_fit import CameraStack, fit_plate, size_from_boxes
 from .plane_fit import SignPlane, fit_plane_paper, fit_vertical_plane
 from .point_filters import statistical_outlier_mask
 from .poses import PoseSet
@@ -107,30 +107,37 @@ def locate_signs(poses: PoseSet, photos_dir, detections: list[Detection],
 
     # One pass over the photos: each is decoded once, however many signs it shows. Decoding and
     # SIFT run in OpenCV without the GIL, so the photos are read on worker threads while this
-    # thread associates the boxes across photos.
+    # thread associates the boxes across photos, and then locates each sign as soon as the
+    # last of its photos is read (on two cores, locating otherwise leaves one idle).
     by_photo: dict[str, list[int]] = {}
     for i, d in enumerate(detections):
         if d.photo in cameras:
             by_photo.setdefault(d.photo, []).append(i)
+    photos = sorted(by_photo)
     views: dict[int, _ViewData] = {}
+    signs = []
     with ThreadPoolExecutor(max_workers=max(1, min(PHOTO_THREADS, os.cpu_count() or 1))) as pool:
         futures = [pool.submit(_read_views, photo_path(photos_dir, photo), cameras[photo],
-                               [(i, detections[i].box) for i in idx], settings)
-                   for photo, idx in sorted(by_photo.items())]
+                               [(i, detections[i].box) for i in by_photo[photo]], settings)
+                   for photo in photos]
         try:
             tracks, loose = associate(cameras, detections, settings.association, settings.ground)
+            # Photos come back in submission order: each track waits for its last photo.
+            position = {photo: k for k, photo in enumerate(photos)}
+            waiting: dict[int, list[SignTrack]] = {}
+            for track in tracks:
+                waiting.setdefault(max(position[detections[i].photo] for i in track.detections), []).append(track)
+            total = len(futures) + len(tracks)   # progress counts photos read and signs located
             for k, future in enumerate(futures):
-                tick(k, len(futures), "reading photos")
+                tick(k + len(signs), total, "locating signs")
                 views.update(future.result())
+                for track in waiting.get(k, []):
+                    signs.append(_locate_track(track, detections, cameras, views, settings))
+                    tick(k + 1 + len(signs), total, "locating signs")
         except BaseException:
             for f in futures:
                 f.cancel()
             raise
-
-    signs = []
-    for k, track in enumerate(tracks):
-        tick(k, len(tracks), "locating signs")
-        signs.append(_locate_track(track, detections, cameras, views, settings))
     tick(len(tracks), len(tracks), "done")
     order = np.lexsort(([s.center[1] for s in signs], [s.center[0] for s in signs])) if signs else []
     signs = [signs[i] for i in order]
@@ -329,8 +336,9 @@ def _rectified_crops(sign_class, size, centre, normals: np.ndarray, views: list[
     world = (centre + gx.reshape(1, -1, 1) * rights[:, None, :]
              + gz.reshape(1, -1, 1) * np.array([0.0, 0.0, 1.0]))                      # [Y, n*n, 3]
     out = []
-    for view, cam in zip(views, cams):
-        uv = cam.project(world.reshape(-1, 3)) - np.asarray(view.crop_origin, float)
+    projected = CameraStack(cams).project(world.reshape(-1, 3))                       # [V, Y*n*n, 2]
+    for view, uv in zip(views, projected):
+        uv = uv - np.asarray(view.crop_origin, float)
         if not np.all(np.isfinite(uv)):
             continue
         # All hypotheses in one remap: their maps stacked one above the other.

@@ -95,22 +95,34 @@ def ratio_matches(a: Features, b: Features, ratio: float = LOWE_RATIO) -> np.nda
 
 def fundamental_matrix(cam1: Camera, cam2: Camera) -> np.ndarray:
     """``F`` with ``x2^T F x1 = 0`` for *undistorted* pixels of ``cam1`` and ``cam2``."""
-    R = cam2.R @ cam1.R.T
-    t = cam2.R @ (cam1.C - cam2.C)
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    E = tx @ R
-    return cam2.K_inv.T @ E @ cam1.K_inv
+    return fundamental_matrices([cam1], [cam2])[0]
+
+
+def fundamental_matrices(cams1: list[Camera], cams2: list[Camera]) -> np.ndarray:
+    """``F [P, 3, 3]`` of each camera pair ``(cams1[p], cams2[p])``, as ``fundamental_matrix``."""
+    R1, R2 = np.stack([c.R for c in cams1]), np.stack([c.R for c in cams2])
+    C1, C2 = np.stack([c.C for c in cams1]), np.stack([c.C for c in cams2])
+    R = R2 @ R1.transpose(0, 2, 1)
+    t = np.einsum("pij,pj->pi", R2, C1 - C2)
+    tx = np.zeros((len(t), 3, 3))
+    tx[:, 0, 1], tx[:, 0, 2], tx[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    tx -= tx.transpose(0, 2, 1)
+    K1_inv = np.stack([c.K_inv for c in cams1])
+    K2_inv = np.stack([c.K_inv for c in cams2])
+    return K2_inv.transpose(0, 2, 1) @ (tx @ R) @ K1_inv
 
 
 def sampson_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """First-order geometric (Sampson) distance, in pixels, of matches ``x1 [M, 2]`` <-> ``x2 [M, 2]``.
 
-    ``sqrt((x2^T F x1)^2 / ((F x1)_1^2 + (F x1)_2^2 + (F^T x2)_1^2 + (F^T x2)_2^2))``.
+    ``sqrt((x2^T F x1)^2 / ((F x1)_1^2 + (F x1)_2^2 + (F^T x2)_1^2 + (F^T x2)_2^2))``; ``F`` is one
+    ``[3, 3]`` for all matches or one per match ``[M, 3, 3]``.
     """
     h1 = np.hstack([x1, np.ones((len(x1), 1))])
     h2 = np.hstack([x2, np.ones((len(x2), 1))])
-    Fx1 = h1 @ F.T
-    Ftx2 = h2 @ F
+    F = np.asarray(F, dtype=np.float64)
+    Fx1 = (F @ h1[:, :, None])[..., 0]
+    Ftx2 = (np.swapaxes(F, -1, -2) @ h2[:, :, None])[..., 0]
     num = (h2 * Fx1).sum(axis=1) ** 2
     den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
     return np.sqrt(num / np.maximum(den, 1e-300))

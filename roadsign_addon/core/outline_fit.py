@@ -19,6 +19,10 @@ from . import templates as catalogue
 from .camera import Camera
 
 UP = np.array([0.0, 0.0, 1.0])
+# The plate fit stops once a step lowers the cost by less than this fraction. Boxes carry about
+# 2 px of error; past this point (about five steps) further steps moved bench plates by under a
+# millimetre and a twentieth of a degree, while stopping at 1e-7 took eight.
+PLATE_FIT_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,6 +100,84 @@ def fitting_outline(sign_class: str) -> np.ndarray:
     return unit[::4] if catalogue.SHAPES[sign_class] == "circle" else unit[::2]
 
 
+class PlateResiduals:
+    """The box-edge residuals of one plate hypothesis, and their Jacobian, for ``fit_plate``.
+
+    Parameters ``p``: centre (3), size and, with ``fit_yaw``, the yaw of the normal. Residuals
+    are box edges in units of ``box_sigma_px`` (a camera seeing the plate behind it gives a
+    large constant), then, with a ``plane``, the centre's offset from it and the yaw's from
+    ``yaw0``.
+    """
+
+    def __init__(self, sign_class: str, stack: CameraStack, boxes: np.ndarray, fit_yaw: bool, yaw0: float,
+                 box_sigma_px: float = 2.0, plane=None, plane_sigma_m: float = 0.02, yaw_sigma: float | None = None):
+        self.unit = fitting_outline(sign_class)
+        self.stack, self.boxes, self.fit_yaw, self.yaw0 = stack, boxes, fit_yaw, yaw0
+        self.box_sigma_px, self.plane, self.plane_sigma_m, self.yaw_sigma = box_sigma_px, plane, plane_sigma_m, yaw_sigma
+
+    def yaw_of(self, p: np.ndarray) -> float:
+        return p[4] if self.fit_yaw else self.yaw0
+
+    def outline(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outline points [N, 3] and the plate's right vector (up x normal) for parameters p."""
+        psi = self.yaw_of(p)
+        right = np.array([-np.sin(psi), np.cos(psi), 0.0])
+        return p[:3] + max(p[3], 1e-3) * (self.unit[:, :1] * right + self.unit[:, 1:2] * UP), right
+
+    def box_residual(self, p: np.ndarray) -> np.ndarray:
+        pred = predicted_boxes(self.stack, self.outline(p)[0])
+        return np.nan_to_num((pred - self.boxes) / self.box_sigma_px, nan=1e3).ravel()
+
+    def residual(self, p: np.ndarray) -> np.ndarray:
+        r = self.box_residual(p)
+        if self.plane is not None:
+            r = np.append(r, (self.plane.normal @ p[:3] - self.plane.offset) / self.plane_sigma_m)
+            if self.fit_yaw and self.yaw_sigma:
+                r = np.append(r, np.angle(np.exp(1j * (p[4] - self.yaw0))) / self.yaw_sigma)
+        return r
+
+    def jacobian(self, p: np.ndarray) -> np.ndarray:
+        """d residual / d p for pinhole cameras: each box edge follows its extreme outline point,
+        so only those four points per view are differentiated."""
+        X, right = self.outline(p)
+        psi, s, st = self.yaw_of(p), max(p[3], 1e-3), self.stack
+        Xc = np.einsum("vij,vnj->vni", st.R, X[None] - st.C[:, None])   # [V, N, 3]
+        x, y, z = Xc[..., 0], Xc[..., 1], Xc[..., 2]
+        fx, sk, fy = st.K[:, 0, 0, None], st.K[:, 0, 1, None], st.K[:, 1, 1, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (fx * x + sk * y) / z
+            v = fy * y / z
+        views = np.arange(len(st.cams))[:, None]
+        extreme = np.stack([np.argmin(u, axis=1), np.argmin(v, axis=1),
+                            np.argmax(u, axis=1), np.argmax(v, axis=1)], axis=1)   # [V, 4] edges x1 y1 x2 y2
+        xe, ye, ze = x[views, extreme], y[views, extreme], z[views, extreme]        # [V, 4]
+        fx, sk, fy = fx[:, :1], sk[:, :1], fy[:, :1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+                # d(pixel)/d(camera point); even edges are u (x1, x2), odd ones v (y1, y2).
+            d_u = np.stack([fx / ze, sk / ze, -(fx * xe + sk * ye) / ze ** 2], axis=-1)
+            d_v = np.stack([np.zeros_like(ze), fy / ze, -fy * ye / ze ** 2], axis=-1)
+        d_cam = np.where((np.arange(4) % 2 == 0)[None, :, None], d_u, d_v)          # [V, 4, 3]
+        d_world = np.einsum("vek,vkj->vej", d_cam, st.R)                           # [V, 4, 3]
+        ux, uz = self.unit[extreme, 0], self.unit[extreme, 1]                      # [V, 4]
+        columns = [d_world, (d_world[..., :2] * right[:2]).sum(-1, keepdims=True) * ux[..., None]
+                   + d_world[..., 2:3] * uz[..., None]]
+        if self.fit_yaw:
+            along = np.array([-np.cos(psi), -np.sin(psi)])
+            columns.append(s * ux[..., None] * (d_world[..., :2] @ along)[..., None])
+        rows = np.concatenate(columns, axis=-1)                                      # [V, 4, P]
+        rows[~np.all(z > 0, axis=1)] = 0.0   # behind a camera: the residual is a constant
+        J = np.nan_to_num(rows.reshape(-1, len(p)) / self.box_sigma_px)
+        if self.plane is not None:
+            extra = np.zeros((1, len(p)))
+            extra[0, :3] = self.plane.normal / self.plane_sigma_m
+            J = np.vstack([J, extra])
+            if self.fit_yaw and self.yaw_sigma:
+                extra = np.zeros((1, len(p)))
+                extra[0, 4] = 1.0 / self.yaw_sigma
+                J = np.vstack([J, extra])
+        return J
+
+
 def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, normal0,
               fit_yaw: bool, box_sigma_px: float = 2.0, plane=None, plane_sigma_m: float = 0.02,
               yaw_sigma_deg: float | None = None) -> PlateFit:
@@ -108,7 +190,6 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
     """
     from scipy.optimize import least_squares
 
-    unit = fitting_outline(sign_class)
     stack = CameraStack(cams)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     s0 = float(np.median(catalogue.STANDARD_SIZES_M[sign_class]))
@@ -116,70 +197,8 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
     if plane is not None:
         c0 = c0 - plane.distances(c0[None])[0] * plane.normal
     yaw0 = float(np.arctan2(normal0[1], normal0[0]))
-    normal0 = np.array([np.cos(yaw0), np.sin(yaw0), 0.0])
-    yaw_sigma = np.radians(yaw_sigma_deg) if yaw_sigma_deg else None
-
-    yaw_fixed = yaw0
-
-    def yaw_of(p):
-        return p[4] if fit_yaw else yaw_fixed
-
-    def outline(p):
-        """Outline points [N, 3] and the plate's right vector (up x normal) for parameters p."""
-        psi = yaw_of(p)
-        right = np.array([-np.sin(psi), np.cos(psi), 0.0])
-        return p[:3] + max(p[3], 1e-3) * (unit[:, :1] * right + unit[:, 1:2] * UP), right
-
-    def box_residual(p):
-        pred = predicted_boxes(stack, outline(p)[0])
-        return np.nan_to_num((pred - boxes) / box_sigma_px, nan=1e3).ravel()
-
-    def residual(p):
-        r = box_residual(p)
-        if plane is not None:
-            r = np.append(r, (plane.normal @ p[:3] - plane.offset) / plane_sigma_m)
-            if fit_yaw and yaw_sigma:
-                r = np.append(r, np.angle(np.exp(1j * (p[4] - yaw0))) / yaw_sigma)
-        return r
-
-    def jacobian(p):
-        """d residual / d p for pinhole cameras: each box edge follows its extreme outline point."""
-        X, right = outline(p)
-        psi, s = yaw_of(p), max(p[3], 1e-3)
-        dX = np.zeros((len(unit), 3, len(p)))                       # [N, 3 (xyz), P]
-        dX[:, :, :3] = np.eye(3)
-        dX[:, :, 3] = unit[:, :1] * right + unit[:, 1:2] * UP
-        if fit_yaw:
-            dX[:, :, 4] = s * unit[:, :1] * np.array([-np.cos(psi), -np.sin(psi), 0.0])
-        Xc = np.einsum("vij,vnj->vni", stack.R, X[None] - stack.C[:, None])   # [V, N, 3]
-        x, y, z = Xc[..., 0], Xc[..., 1], Xc[..., 2]
-        fx, sk, fy = stack.K[:, 0, 0, None], stack.K[:, 0, 1, None], stack.K[:, 1, 1, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            du = np.stack([fx / z, sk / z, -(fx * x + sk * y) / z ** 2], axis=-1)   # [V, N, 3]
-            dv = np.stack([np.zeros_like(z), fy / z, -fy * y / z ** 2], axis=-1)
-            u = (fx * x + sk * y) / z + stack.K[:, 0, 2, None]
-            v = fy * y / z + stack.K[:, 1, 2, None]
-        # Through R: d(u)/dX = du @ R, then d/dp through dX.
-        du_dp = np.einsum("vnk,vkj,njp->vnp", du, stack.R, dX)          # [V, N, P]
-        dv_dp = np.einsum("vnk,vkj,njp->vnp", dv, stack.R, dX)
-        views = np.arange(len(stack.cams))
-        rows = np.stack([du_dp[views, np.argmin(u, axis=1)], dv_dp[views, np.argmin(v, axis=1)],
-                         du_dp[views, np.argmax(u, axis=1)], dv_dp[views, np.argmax(v, axis=1)]], axis=1)
-        rows[~np.all(z > 0, axis=1)] = 0.0   # behind a camera: the residual is a constant
-        J = np.nan_to_num(rows.reshape(-1, len(p)) / box_sigma_px)
-        if plane is not None:
-            extra = np.zeros((1, len(p)))
-            extra[0, :3] = plane.normal / plane_sigma_m
-            J = np.vstack([J, extra])
-            if fit_yaw and yaw_sigma:
-                extra = np.zeros((1, len(p)))
-                extra[0, 4] = 1.0 / yaw_sigma
-                J = np.vstack([J, extra])
-        return J
-
-    def unpack(p):
-        psi = yaw_of(p)
-        return p[:3], p[3], np.array([np.cos(psi), np.sin(psi), 0.0])
+    model = PlateResiduals(sign_class, stack, boxes, fit_yaw, yaw0, box_sigma_px, plane, plane_sigma_m,
+                           np.radians(yaw_sigma_deg) if yaw_sigma_deg else None)
 
     p0 = np.array([*c0, s0] + ([yaw0] if fit_yaw else []))
     # Without a plane the yaw has a mirror solution about the line of sight: start on both sides.
@@ -190,19 +209,21 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
     best = None
     for start in starts:
         if stack.pinhole:
-            x, cost = robust_levenberg_marquardt(residual, jacobian, start)
+            x, cost = robust_levenberg_marquardt(model.residual, model.jacobian, start,
+                                                 tolerance=PLATE_FIT_TOLERANCE)
         else:
             # Boxes carry ~2 px of error: 1e-6 relative is far finer than the answer needs.
-            sol = least_squares(residual, start, loss="soft_l1", f_scale=1.0, max_nfev=200,
+            sol = least_squares(model.residual, start, loss="soft_l1", f_scale=1.0, max_nfev=200,
                                 ftol=1e-6, xtol=1e-6, gtol=1e-6)
             x, cost = sol.x, sol.cost
         if best is None or cost < best[1]:
             best = (x, cost)
-    c, s, n = unpack(best[0])
+    psi = model.yaw_of(best[0])
+    c, s, n = best[0][:3], best[0][3], np.array([np.cos(psi), np.sin(psi), 0.0])
     towards = np.mean([cam.C for cam in cams], axis=0) - c
     if n @ towards < 0:  # keep the face toward the cameras that saw it
         n = -n
-    rms = float(np.sqrt(np.mean((box_residual(best[0]) * box_sigma_px) ** 2)))
+    rms = float(np.sqrt(np.mean((model.box_residual(best[0]) * box_sigma_px) ** 2)))
     return PlateFit(c, float(abs(s)), n, rms)
 
 

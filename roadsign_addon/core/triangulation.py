@@ -124,21 +124,41 @@ class RayIntersection:
 def intersect_rays(origins: np.ndarray, directions: np.ndarray, max_condition: float = 1e8) -> RayIntersection:
     """The point closest, in the least-squares sense, to rays ``origins [N, 3] + t directions [N, 3]``.
 
-    Minimises the sum of squared perpendicular distances: ``sum_i (I - d_i d_i^T)(X - o_i)``
-    gives the normal equations ``(sum_i M_i) X = sum_i M_i o_i``. Parallel or single rays leave
-    the system singular: reported in ``reason`` with X at the origins' mean, never NaN.
+    Minimises the sum of squared perpendicular distances (see ``intersect_ray_sets``). Parallel
+    or single rays leave the system singular: reported in ``reason`` with X at the origins'
+    mean, never NaN.
     """
     o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
     if len(o) < 2:
         return RayIntersection(o.mean(axis=0) if len(o) else np.zeros(3), 0.0, "fewer than two rays")
-    M = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # [N, 3, 3] projectors across each ray
-    A = M.sum(axis=0)
-    b = np.einsum("nij,nj->i", M, o)
-    w = np.linalg.eigvalsh(A)
-    if w[0] <= 0 or w[-1] / w[0] > max_condition:
+    X, rms, ok = intersect_ray_sets(o[None], d[None], max_condition)
+    if not ok[0]:
         return RayIntersection(o.mean(axis=0), 0.0, "rays are parallel")
-    X = np.linalg.solve(A, b)
-    perp = np.einsum("nij,nj->ni", M, X - o)
-    return RayIntersection(X, float(np.sqrt((perp ** 2).sum(axis=1).mean())), "")
+    return RayIntersection(X[0], float(rms[0]), "")
+
+
+def intersect_ray_sets(origins: np.ndarray, directions: np.ndarray,
+                       max_condition: float = 1e8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``P`` independent ray intersections at once: rays ``origins [P, N, 3] + t directions [P, N, 3]``.
+
+    Each set's ``sum_i (I - d_i d_i^T)(X - o_i) = 0`` gives the normal equations
+    ``(sum_i M_i) X = sum_i M_i o_i``. Returns ``X [P, 3]``, the RMS ray distance ``[P]`` and
+    ``ok [P]``: False where the system is singular or worse conditioned than ``max_condition``
+    (parallel rays), X there being the origins' mean.
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=2, keepdims=True)
+    M = np.eye(3) - d[..., :, None] * d[..., None, :]   # [P, N, 3, 3] projectors across each ray
+    A = M.sum(axis=1)
+    b = np.einsum("pnij,pnj->pi", M, o)
+    w = np.linalg.eigvalsh(A)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = (w[:, 0] > 0) & (w[:, -1] / w[:, 0] <= max_condition)
+    X = o.mean(axis=1)
+    if ok.any():
+        X[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+    perp = np.einsum("pnij,pnj->pni", M, X[:, None] - o)
+    rms = np.where(ok, np.sqrt((perp ** 2).sum(axis=2).mean(axis=1)), 0.0)
+    return X, rms, ok
