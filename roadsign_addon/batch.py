@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-threshold", type=float, default=0.5)
     parser.add_argument("--tile", type=int, default=1024, help="detector tile side (px)")
     parser.add_argument("--paper", action="store_true", help="the paper's plain localisation method")
+    parser.add_argument("--place-doubtful", action="store_true",
+                        help="also place doubtful signs (flagged boxes_disagree / weak_detections; "
+                             "the inventory holds them either way)")
     parser.add_argument("--blend", metavar="city.blend", help="open this file first (the bpy module; "
                                                               "under blender -b give it to Blender)")
     parser.add_argument("--out", required=True, metavar="OUT.blend", help="where the embedded city is saved")
@@ -47,7 +50,8 @@ def run(args) -> int:
 
 
 def embed(args):
-    """Detect & Embed as ``run`` does it; returns the inventory that was placed and written."""
+    """Detect & Embed as ``run`` does it; returns (the inventory written, the part of it placed:
+    without the doubtful signs unless ``--place-doubtful``)."""
     import bpy
 
     from .blender.detect_embed import detector_paths
@@ -70,7 +74,7 @@ def embed(args):
     python, checkpoint = detector_paths(bpy.context, args.python or "", args.checkpoint or "")
     settings = EmbedSettings(score_threshold=args.score_threshold, tile=args.tile,
                              overlap=min(128, args.tile // 4), device=args.device,
-                             method="paper" if args.paper else "refined")
+                             method="paper" if args.paper else "refined", place_doubtful=args.place_doubtful)
     job = EmbedJob(args.images, args.cameras, python, checkpoint, args.tiles, settings)
     shown = [None]
 
@@ -86,7 +90,8 @@ def embed(args):
     def report(kinds, message):
         print(f"roadsign embed: {message}", flush=True)
 
-    place_signs(bpy.context.scene, inventory, report=report)
+    placed = job.to_place()
+    place_signs(bpy.context.scene, placed, report=report)
     for note in job.notes:
         print(f"roadsign embed: note: {note}", flush=True)
     partial = out.with_name(f"{out.stem}.part-{os.getpid()}.blend")
@@ -101,8 +106,9 @@ def embed(args):
         for leftover in (partial, Path(str(partial) + "1")):
             if leftover.exists():
                 leftover.unlink()
-    print(f"roadsign embed: {len(inventory.signs)} signs -> {out}, {inventory_path}", flush=True)
-    return inventory
+    print(f"roadsign embed: {len(placed.signs)} of {len(inventory.signs)} signs placed -> {out}; "
+          f"all in {inventory_path}", flush=True)
+    return inventory, placed
 
 
 def main(argv: list[str] | None = None) -> int:

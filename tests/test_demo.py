@@ -20,7 +20,7 @@ def test_the_demo_embeds_every_sign_and_renders_before_and_after(ci_scene, tmp_p
     ckpt = tmp_path / "truth.pt"
     save_truth_checkpoint(ci_scene, ckpt)
     summary = run_demo(tmp_path / "demo", str(ckpt), sys.executable, width=192, height=128, samples=2)
-    assert summary["signs_true"] == 8
+    assert summary["signs_true"] == 8 and summary["doubtful_not_placed"] == 0
     assert summary["recall"] == 1.0 and summary["precision"] == 1.0
     assert summary["centre_error_cm"]["p95"] < 15.0 and summary["orientation_error_deg"]["p95"] < 10.0
     # Sizes are always right; the artwork of a 12-30 px plate is harder: at most one of eight wrong.

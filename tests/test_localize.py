@@ -47,6 +47,7 @@ def test_signs_are_located_oriented_sized_and_textured(painted):
         # A flat no-entry disc gives SIFT little to hold on to: the flag must say so honestly.
         assert ("low_support" in sign.quality) == (sign.n_points < LocateSettings().min_points)
         assert len(sign.views) >= 3
+        assert not sign.doubtful and sign.box_rms_px < 2.0, (sign.quality, sign.box_rms_px)
     assert sum("low_support" not in s.quality for s in inv.signs) >= 2
 
 
@@ -68,6 +69,40 @@ def test_without_matched_points_the_boxes_still_place_the_sign(painted):
         assert "low_support" in sign.quality
         assert np.linalg.norm(sign.center - t.centre) < 0.15
         assert angle_deg(sign.normal, t.normal) < 25.0
+
+
+def test_weak_detections_without_matched_points_make_a_sign_doubtful(painted):
+    from dataclasses import replace
+
+    photos, poses, dets, truth = painted
+    own = [d for d, s in zip(dets, truth) if s == 0]
+    weak = [replace(d, score=0.7) for d in own]
+    doubted = locate_signs(poses, photos, weak, LocateSettings(min_points=10_000)).signs
+    assert len(doubted) == 1 and {"low_support", "weak_detections"} <= set(doubted[0].quality)
+    assert doubted[0].doubtful and abs(doubted[0].score - 0.7) < 1e-9
+    # Matched points on a plane vouch for the sign whatever the scores; so do confident boxes.
+    assert not locate_signs(poses, photos, weak).signs[0].doubtful
+    assert not locate_signs(poses, photos, [replace(d, score=0.9) for d in own],
+                            LocateSettings(min_points=10_000)).signs[0].doubtful
+
+
+def test_boxes_no_single_plate_explains_make_a_sign_doubtful(painted):
+    from dataclasses import replace
+
+    photos, poses, dets, truth = painted
+    own = [d for d, s in zip(dets, truth) if s == 1][:5]
+
+    def grown(d, k):
+        x1, y1, x2, y2 = d.box
+        cx, cy, hw, hh = (x1 + x2) / 2, (y1 + y2) / 2, k * (x2 - x1) / 2, k * (y2 - y1) / 2
+        return replace(d, box=(cx - hw, cy - hh, cx + hw, cy + hh))
+
+    # Two of five boxes twice the plate's size (one odd box alone is forgiven).
+    mixed = own[:3] + [grown(d, 2.0) for d in own[3:]]
+    signs = locate_signs(poses, photos, mixed).signs
+    assert len(signs) == 1 and "boxes_disagree" in signs[0].quality and signs[0].doubtful
+    one_odd = locate_signs(poses, photos, own[:4] + [grown(own[4], 2.0)]).signs
+    assert len(one_odd) == 1 and not one_odd[0].doubtful
 
 
 def test_a_sign_seen_once_is_unlocated_not_guessed(painted):

@@ -5,7 +5,8 @@ import pytest
 
 from roadsign_addon.core.camera import Camera, look_at
 from roadsign_addon.core.outline_fit import (CameraStack, PlateResiduals, fit_plate, fitting_outline,
-                                             plate_outline_world, predicted_boxes)
+                                             measured_edges, plate_box_rms_px, plate_outline_world,
+                                             predicted_boxes)
 from roadsign_addon.core.plane_fit import SignPlane
 
 CENTRE = np.array([2.0, -1.0, 2.6])
@@ -51,3 +52,40 @@ def test_fit_plate_recovers_the_plate_its_boxes_came_from(dist):
     assert abs(fit.size_m - 0.4) < 2e-3
     assert np.degrees(np.arccos(np.clip(fit.normal @ NORMAL, -1, 1))) < 0.5
     assert fit.rms_px < 0.05
+
+
+def test_box_edges_on_the_photo_border_are_not_measured():
+    cams = cameras()[:2]
+    boxes = np.array([[0.4, 100.0, 40.0, 1199.0], [10.0, 0.0, 1598.6, 50.0]])
+    np.testing.assert_array_equal(measured_edges(cams, boxes), [[False, True, True, False], [True, False, False, True]])
+
+
+def test_a_plate_running_out_of_a_photo_is_fitted_from_its_measured_edges():
+    cams = cameras()
+    boxes = true_boxes(cams)
+    # The first photo sees the plate cut by its left border: the box ends there, not at the plate.
+    shift = boxes[0, 0] + 6.0
+    cams[0] = Camera(cams[0].name, cams[0].width, cams[0].height, cams[0].K - np.array([[0, 0, shift], [0, 0, 0], [0, 0, 0]]),
+                     [], cams[0].R, cams[0].C)
+    boxes = true_boxes(cams)
+    assert boxes[0, 0] < 0
+    boxes[0, 0] = 0.0
+    fit = fit_plate("mandatory", cams, boxes, CENTRE + [0.2, 0.1, -0.1],
+                    np.array([np.cos(YAW + 0.2), np.sin(YAW + 0.2), 0.0]), fit_yaw=True)
+    assert np.linalg.norm(fit.centre - CENTRE) < 2e-3 and abs(fit.size_m - 0.4) < 2e-3
+    assert plate_box_rms_px("mandatory", cams, boxes, CENTRE, NORMAL, 0.4) < 1e-6
+
+
+def test_box_rms_is_small_for_one_plate_large_for_boxes_of_two_and_spares_one_odd_box():
+    cams = cameras()
+    boxes = true_boxes(cams)
+    assert plate_box_rms_px("mandatory", cams, boxes, CENTRE, NORMAL, 0.4) < 1e-6
+    # Two photos' boxes from a plate 1.5 m away: no one plate explains them.
+    other = predicted_boxes(cams, plate_outline_world(fitting_outline("mandatory"), CENTRE + [0, 0, 1.5], NORMAL, 0.4))
+    mixed = np.vstack([boxes[:2], other[2:]])
+    assert plate_box_rms_px("mandatory", cams, mixed, CENTRE, NORMAL, 0.4) > 10.0
+    # One odd box among four is left out.
+    odd = boxes.copy()
+    odd[3] = other[3]
+    assert plate_box_rms_px("mandatory", cams, odd, CENTRE, NORMAL, 0.4) < 1e-6
+    assert plate_box_rms_px("mandatory", cams[:3], mixed[:3], CENTRE, NORMAL, 0.4) > 10.0

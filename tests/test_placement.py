@@ -42,6 +42,7 @@ def make_sign(i, center, yaw_deg, template_id=None, pole_base=None) -> Sign:
                 size_m=tpl.size_m, score=0.8 + 0.01 * i, views=[f"IMG_{i}_a.jpg", f"IMG_{i}_b.jpg"],
                 n_points=30 + i, residual_m=0.004 * (i + 1), quality=["few_points"] if i % 2 else [],
                 pole_base=None if pole_base is None else np.asarray(pole_base, float),
+                box_rms_px=None if i % 3 == 0 else 0.25 * i,
                 source=[{"photo": f"IMG_{i}_a.jpg", "box": [1, 2, 3, 4], "score": 0.9},
                         {"photo": f"IMG_{i}_b.jpg", "box": [5, 6, 7, 8], "score": 0.8}])
 
@@ -179,7 +180,8 @@ def test_saved_and_reopened_the_link_instancing_and_properties_are_intact(scene,
         assert_matrix(np.array(obj.matrix_world), sign_matrix(sign))
         assert (obj["class"], obj["template"], obj["texture"]) == (sign.sign_class, sign.template, sign.texture)
         assert obj["score"] == pytest.approx(sign.score) and obj["residual_m"] == pytest.approx(sign.residual_m)
-        assert obj["size_m"] == pytest.approx(sign.size_m)
+        assert obj["size_m"] == pytest.approx(sign.size_m) and obj["n_points"] == sign.n_points
+        assert obj.get("box_rms_px") == (None if sign.box_rms_px is None else pytest.approx(sign.box_rms_px))
         assert list(obj["views"]) == sign.views and list(obj["quality"]) == sign.quality
         assert list(obj["source"]) == [f"IMG_{i}_a.jpg", f"IMG_{i}_b.jpg"]
         assert obj["roadsign_placed_center"].to_list() == sign.center.tolist()

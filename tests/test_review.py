@@ -70,6 +70,7 @@ def make_sign(i, center, yaw_deg, template_id=None, pole_base=None, source=None,
                 yaw_deg=float(yaw_deg), size_m=tpl.size_m, score=SCORES[i % 4], views=["a.jpg", "b.jpg"],
                 n_points=20 + i, residual_m=0.01, quality=list(QUALITY[i % 4]),
                 pole_base=None if pole_base is None else np.asarray(pole_base, float),
+                box_rms_px=0.5 * i if i % 2 else None,
                 source=source if source is not None else
                 [{"photo": "a.jpg", "box": [10.0 + i, 20.0, 30.0 + i, 44.0], "score": 0.9},
                  {"photo": "b.jpg", "box": [50.0, 60.0, 70.0, 84.0 + i], "score": 0.8}])
@@ -416,6 +417,9 @@ def test_export_writes_the_signs_as_they_stand_in_the_crs(scene, tmp_path):
     np.testing.assert_allclose(features["S0002"]["geometry"]["coordinates"], [500003.25, 5000006.5, 2.75], atol=1e-3)
     assert "hand_edited" in features["S0002"]["properties"]["quality"]
     assert "hand_edited" not in features["S0001"]["properties"]["quality"]
+    # What the localisation measured travels with the placed sign into the export.
+    assert [features[f"S000{i}"]["properties"]["n_points"] for i in range(4)] == [20, 21, 22, 23]
+    assert [features[f"S000{i}"]["properties"]["box_rms_px"] for i in range(4)] == [None, 0.5, None, 1.5]
     assert features["S0001"]["properties"]["source"] == [{"photo": "a.jpg", "box": [11.0, 20.0, 31.0, 44.0]},
                                                          {"photo": "b.jpg", "box": [50.0, 60.0, 70.0, 85.0]}]
     with open(tmp_path / "signs.csv", newline="") as f:

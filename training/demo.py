@@ -105,19 +105,21 @@ def run_demo(out_dir: Path, checkpoint: str | None = None, python: str | None = 
     args = argparse.Namespace(
         images=str(scene_dir / "photos"), cameras=str(scene_dir / "cameras.xml"), tiles=str(scene_dir / "mesh"),
         checkpoint=checkpoint, python=python, device="auto", score_threshold=0.5, tile=1024, paper=False,
+        place_doubtful=False,
         blend=str(city), out=str(out_dir / "out.blend"), inventory=str(out_dir / "inventory.geojson"))
-    inventory = batch.embed(args)
+    located, placed = batch.embed(args)
     embed_s = time.perf_counter() - embed_started
-    inventory.write(out_dir / "inventory.json")
+    located.write(out_dir / "inventory.json")
 
     print("demo: rendering the city with the embedded signs", flush=True)
     render_both("after")
     _side_by_side([(out_dir / "before.png", out_dir / "after.png"),
                    (out_dir / "before_near.png", out_dir / "after_near.png")], out_dir / "before_after.png",
-                  ("before: the photogrammetry mesh", f"after Detect & Embed: {len(inventory.signs)} signs"))
+                  ("before: the photogrammetry mesh", f"after Detect & Embed: {len(placed.signs)} signs"))
 
-    errors = sign_errors(inventory.signs, truth, inventory.georef)
+    errors = sign_errors(placed.signs, truth, placed.georef)   # the signs placed, as the user sees them
     summary = {"scene": str(scene_dir), "checkpoint": checkpoint, "embed_seconds": embed_s,
+               "doubtful_not_placed": len(located.signs) - len(placed.signs),
                "total_seconds": time.perf_counter() - started, **errors,
                "files": {k: str(out_dir / v) for k, v in (
                    ("blend", "out.blend"), ("inventory", "inventory.geojson"), ("before", "before.png"),
@@ -137,7 +139,8 @@ def format_summary(s: dict) -> str:
     c, o = s["centre_error_cm"], s["orientation_error_deg"]
     lines = [
         f"signs in the city       {s['signs_true']}",
-        f"signs placed            {s['signs_placed']} ({s['signs_matched']} within 0.5 m of a true sign of their class)",
+        f"signs placed            {s['signs_placed']} ({s['signs_matched']} within 0.5 m of a true sign of their class; "
+        f"{s['doubtful_not_placed']} doubtful left in the inventory only)",
         f"recall / precision      {pct(s['recall'])} / {pct(s['precision'])}",
         f"template right          {pct(s['template_accuracy'])} (size {pct(s['size_accuracy'])}, "
         f"texture {pct(s['texture_accuracy'])})",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from ..core.errors import InputError
 
@@ -45,6 +45,10 @@ class RoadSignJob(bpy.types.PropertyGroup):
                                                    "the points, z = ax + by + c)")])
     min_points: IntProperty(name="Min Points", default=12, min=3, max=1000,
                             description="Signs with fewer matched points are placed from their boxes alone")
+    place_doubtful: BoolProperty(name="Place Doubtful Signs", default=False,
+                                 description="Also place signs whose boxes no single plate explains, or whose "
+                                             "detections are too weak (flagged boxes_disagree / weak_detections); "
+                                             "they are in the inventory either way")
 
     @classmethod
     def register(cls):
@@ -74,7 +78,8 @@ def job_from_settings(settings, python: str, checkpoint: str):
 
     tuned = EmbedSettings(score_threshold=settings.score_threshold, tile=settings.tile,
                           overlap=min(128, settings.tile // 4), device=settings.device,
-                          method=settings.method, min_points=settings.min_points)
+                          method=settings.method, min_points=settings.min_points,
+                          place_doubtful=settings.place_doubtful)
     return EmbedJob(path(settings.photos_dir), path(settings.pose_file), python, checkpoint,
                     path(settings.tiles_dir), tuned)
 
@@ -83,7 +88,7 @@ def embed(scene, job, report) -> None:
     """Place the finished ``job``'s inventory in ``scene`` (checked first: on error, unchanged)."""
     from .placement import place_signs
 
-    place_signs(scene, job.inventory, report=report)
+    place_signs(scene, job.to_place(), report=report)
     for note in job.notes:
         report({'WARNING'}, note)
 
@@ -226,6 +231,7 @@ class ROADSIGN_PT_detect_embed(bpy.types.Panel):
         column = layout.column(heading="Localisation", align=True)
         column.prop(job, "method")
         column.prop(job, "min_points")
+        column.prop(job, "place_doubtful")
         python, checkpoint = detector_paths(context)
         if not python or not checkpoint:
             layout.label(text="Set the detector in the add-on preferences", icon='ERROR')

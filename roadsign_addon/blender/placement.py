@@ -8,7 +8,8 @@ An empty (``instance_type = 'COLLECTION'``) instancing its template's collection
 city file stays small and a rebuilt templates file updates every sign). Its world matrix is
 ``core.sign_transform.sign_matrix``. The empties live in the "Road Signs" collection, one child
 collection per class. Custom properties on each: ``class, template, texture, score, views,
-residual_m, quality, size_m, source`` (the photos it was detected in), ``source_boxes`` (its box
+residual_m, quality, n_points, size_m, source`` (the photos it was detected in), ``box_rms_px``
+(where the localisation measured it), ``source_boxes`` (its box
 ``x1, y1, x2, y2`` in each of those photos, flat, in the same order), ``pole_length_m``,
 ``inventory_id`` (its id in the inventory it came from) and ``roadsign_id``, the STABLE id it keeps
 across runs. The reconcile state: ``roadsign_placed_matrix`` (row-major 4x4 as placed),
@@ -47,6 +48,7 @@ step: the operator calling it (``bl_options={'UNDO'}``) makes the run one step.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import time
@@ -420,13 +422,17 @@ def _write_sign(obj, sign_id, sign, collection, matrix, length) -> None:
         ID_KEY: sign_id, "inventory_id": str(sign.id), "class": sign.sign_class, "template": sign.template,
         "texture": sign.texture, "score": float(sign.score), "views": [str(v) for v in sign.views],
         "residual_m": float(sign.residual_m), "quality": [str(q) for q in sign.quality],
-        "size_m": float(sign.size_m), "source": photos, "source_boxes": boxes,
+        "n_points": int(sign.n_points), "size_m": float(sign.size_m), "source": photos, "source_boxes": boxes,
         "pole_length_m": float(length),
         PLACED_CENTER_KEY: [float(v) for v in sign.center], PLACED_CLASS_KEY: sign.sign_class,
         PLACED_TEMPLATE_KEY: sign.template,
         # As Blender holds it (float32), so an untouched sign compares equal on the next run.
         PLACED_MATRIX_KEY: _world_matrix(obj).ravel().tolist(),
     }
+    if sign.box_rms_px is not None and math.isfinite(sign.box_rms_px):
+        props["box_rms_px"] = float(sign.box_rms_px)
+    elif "box_rms_px" in obj:
+        del obj["box_rms_px"]
     for key, value in props.items():
         obj[key] = value
 

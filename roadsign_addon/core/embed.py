@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .errors import InputError
+from .inventory import DOUBTFUL_FLAGS
 
 # Where the job's progress fraction goes by stage (the detector takes most of the time).
 STAGES = {"poses": (0.0, 0.03), "ground": (0.03, 0.08), "worker": (0.08, 0.12),
@@ -38,6 +39,7 @@ class EmbedSettings:
     method: str = "refined"          # "paper": ratio test only, box centre of the points, z = ax + by + c
     min_points: int = 12             # fewer matched points: placed from the boxes alone (low_support)
     max_reprojection_px: float = 2.0
+    place_doubtful: bool = False     # place doubtful signs too (core.inventory.DOUBTFUL_FLAGS)
 
     def checked(self) -> "EmbedSettings":
         def bad(name, why):
@@ -207,6 +209,20 @@ class EmbedJob:
             lambda: locate_signs(self.poses, self.photos_dir, self.detections, settings, progress))
         self._at("locate", 1.0, f"{len(self.inventory.signs)} signs located from "
                                 f"{len(self.detections)} detections")
+        doubtful = sum(s.doubtful for s in self.inventory.signs)
+        if doubtful and not self.settings.place_doubtful:
+            self.notes.append(f"{doubtful} doubtful sign(s) not placed (kept in the inventory, flagged "
+                              f"{' or '.join(DOUBTFUL_FLAGS)}); turn on 'Place doubtful signs' to place them")
+
+    def to_place(self):
+        """The inventory Detect & Embed places: without the doubtful signs unless the settings
+        ask for them."""
+        from .inventory import Inventory
+
+        inv = self.inventory
+        if self.settings.place_doubtful:
+            return inv
+        return Inventory(inv.georef, [s for s in inv.signs if not s.doubtful], inv.unlocated)
 
     def _in_thread(self, work):
         """Run ``work()`` on a thread, yielding until it is done; its result or its error."""

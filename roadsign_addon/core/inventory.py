@@ -26,7 +26,11 @@ class Sign:
 
     ``quality`` flags: ``low_support`` (too few matched points: position from the box rays,
     orientation from the cameras' side), ``degenerate_spread``, ``weak_consensus``,
-    ``few_points``, ``assumed_mount_height`` (no ground known: the pole base is guessed).
+    ``few_points``, ``assumed_mount_height`` (no ground known: the pole base is guessed), and
+    the two that make a sign *doubtful* (``DOUBTFUL_FLAGS``): ``boxes_disagree`` (no single
+    plate of its class explains its boxes: ``box_rms_px`` is too large) and ``weak_detections``
+    (no plane of matched points confirms it and its detections' mean score is low).
+    Detect & Embed leaves doubtful signs in the inventory but does not place them unless asked.
     """
 
     id: str
@@ -47,6 +51,14 @@ class Sign:
     angle_spread_deg: float = 0.0
     scores: dict = field(default_factory=dict)   # template choice: class votes, size, texture similarity
     source: list[dict] = field(default_factory=list)  # the detections: photo, box, score
+    box_rms_px: float | None = None   # how far the placed plate's outline misses its boxes (RMS)
+
+    @property
+    def doubtful(self) -> bool:
+        return any(q in DOUBTFUL_FLAGS for q in self.quality)
+
+
+DOUBTFUL_FLAGS = ("boxes_disagree", "weak_detections")
 
 
 @dataclass
@@ -80,6 +92,7 @@ class Inventory:
                 "pole_base": None if s.pole_base is None else self.georef.to_crs(s.pole_base).tolist(),
                 "size_estimate_m": None if s.size_estimate_m is None else float(s.size_estimate_m),
                 "angle_spread_deg": float(s.angle_spread_deg),
+                "box_rms_px": None if s.box_rms_px is None or not np.isfinite(s.box_rms_px) else float(s.box_rms_px),
                 "scores": s.scores,
                 "source": s.source,
             }
@@ -137,7 +150,7 @@ def read_inventory(path: str | os.PathLike) -> Inventory:
                 n_points=s["n_points"], residual_m=s["residual_m"], quality=list(s["quality"]),
                 pole_base=None if s.get("pole_base") is None else georef.to_local(np.array(s["pole_base"], float)),
                 size_estimate_m=s.get("size_estimate_m"), angle_spread_deg=s.get("angle_spread_deg", 0.0),
-                scores=s.get("scores", {}), source=s.get("source", [])))
+                scores=s.get("scores", {}), source=s.get("source", []), box_rms_px=s.get("box_rms_px")))
         unlocated = [Unlocated(**u) for u in data.get("unlocated", [])]
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, "signs", f"not an inventory ({e})") from None

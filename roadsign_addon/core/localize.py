@@ -25,7 +25,7 @@ from .camera import Camera
 from .grouping import GroupingSettings, group_views, view_directions
 from .inventory import Inventory, Sign, Unlocated
 from .matching import BOX_MARGIN, Features, crop_window, extract_features, match_pair
-from .outline_fit import CameraStack, fit_plate, size_from_boxes
+from .outline_fit import CameraStack, fit_plate, plate_box_rms_px, size_from_boxes
 from .plane_fit import SignPlane, fit_plane_paper, fit_vertical_plane
 from .point_filters import statistical_outlier_mask
 from .poses import PoseSet
@@ -55,6 +55,15 @@ class LocateSettings:
     plane_sigma_m: float = 0.02          # expected error of the fitted plane's offset
     min_yaw_sigma_deg: float = 1.0       # the plane's direction is trusted to this at best
     refine_yaw_by_texture: bool = True   # align the rectified photos with the artwork
+    # Doubtful signs (see core.inventory.Sign). The placed plate misses its boxes by more than
+    # this RMS (px, or this fraction of the box diagonal): with the default detector on the
+    # training scenes, true signs' plates miss their boxes by 0.4 px (median), 1 px or 4 % of
+    # the box at the 95th percentile; the limits are about three times that. Or the sign has no
+    # plane of matched points (low_support) and its boxes' mean score is under this: on the
+    # training scenes true signs averaged 0.92 and over, tracks of false detections 0.62-0.89.
+    max_box_rms_px: float = 3.0
+    max_box_rms_fraction: float = 0.075
+    min_unsupported_score: float = 0.85
     ground: object = None                # core.ground.FlatGround / MeshGround, where known
 
     @staticmethod
@@ -238,17 +247,25 @@ def _locate_track(track: SignTrack, detections: list[Detection], cameras: dict[s
     else:
         pole_base[2] = centre[2] - catalogue.MOUNT_HEIGHT_M
         flags.append("assumed_mount_height")
+    box_rms = plate_box_rms_px(sign_class, cams, boxes, centre, normal, size_est)
+    box_diag = float(np.median(np.hypot(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
+    if box_rms > max(settings.max_box_rms_px, settings.max_box_rms_fraction * box_diag):
+        flags.append("boxes_disagree")
+    score = float(np.mean([detections[i].score for i in members]))
+    if plane is None and score < settings.min_unsupported_score:
+        flags.append("weak_detections")
     spread = float(max_ray_angle_deg(view_directions(centres, centre)[None], np.ones((1, len(cams)), bool))[0])
     sizes = catalogue.STANDARD_SIZES_M[sign_class]
     return Sign(
         id="", sign_class=sign_class, template=tmpl.id, texture=tmpl.texture, center=centre,
         normal=normal, yaw_deg=float(np.degrees(np.arctan2(normal[1], normal[0]))), size_m=size,
-        score=float(np.mean([detections[i].score for i in members])),
+        score=score,
         views=[detections[i].photo for i in members], n_points=int(len(X)), residual_m=float(residual),
         quality=sorted(set(flags)), pole_base=pole_base, size_estimate_m=float(size_est),
         angle_spread_deg=spread,
         scores={"class": class_votes, "size": {f"{s:.2f}": float(abs(s - size_est)) for s in sizes},
                 "texture": texture_scores, "triangulated_points": n_triangulated},
+        box_rms_px=box_rms,
         source=[{"photo": detections[i].photo, "box": list(detections[i].box), "score": detections[i].score}
                 for i in members])
 

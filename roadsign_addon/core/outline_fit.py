@@ -114,6 +114,12 @@ class PlateResiduals:
         self.unit = fitting_outline(sign_class)
         self.stack, self.boxes, self.fit_yaw, self.yaw0 = stack, boxes, fit_yaw, yaw0
         self.box_sigma_px, self.plane, self.plane_sigma_m, self.yaw_sigma = box_sigma_px, plane, plane_sigma_m, yaw_sigma
+        self.measured = measured_edges(stack.cams, boxes).ravel()
+
+    def rms_px(self, p: np.ndarray) -> float:
+        """RMS (px) of the measured box edges' residuals; NaN when no edge is measured."""
+        r = self.box_residual(p)[self.measured] * self.box_sigma_px
+        return float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan")
 
     def yaw_of(self, p: np.ndarray) -> float:
         return p[4] if self.fit_yaw else self.yaw0
@@ -126,7 +132,8 @@ class PlateResiduals:
 
     def box_residual(self, p: np.ndarray) -> np.ndarray:
         pred = predicted_boxes(self.stack, self.outline(p)[0])
-        return np.nan_to_num((pred - self.boxes) / self.box_sigma_px, nan=1e3).ravel()
+        r = np.nan_to_num((pred - self.boxes) / self.box_sigma_px, nan=1e3).ravel()
+        return np.where(self.measured, r, 0.0)
 
     def residual(self, p: np.ndarray) -> np.ndarray:
         r = self.box_residual(p)
@@ -166,6 +173,7 @@ class PlateResiduals:
             columns.append(s * ux[..., None] * (d_world[..., :2] @ along)[..., None])
         rows = np.concatenate(columns, axis=-1)                                      # [V, 4, P]
         rows[~np.all(z > 0, axis=1)] = 0.0   # behind a camera: the residual is a constant
+        rows[~self.measured.reshape(-1, 4)] = 0.0
         J = np.nan_to_num(rows.reshape(-1, len(p)) / self.box_sigma_px)
         if self.plane is not None:
             extra = np.zeros((1, len(p)))
@@ -223,8 +231,7 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
     towards = np.mean([cam.C for cam in cams], axis=0) - c
     if n @ towards < 0:  # keep the face toward the cameras that saw it
         n = -n
-    rms = float(np.sqrt(np.mean((model.box_residual(best[0]) * box_sigma_px) ** 2)))
-    return PlateFit(c, float(abs(s)), n, rms)
+    return PlateFit(c, float(abs(s)), n, model.rms_px(best[0]))
 
 
 def soft_l1_cost(r: np.ndarray) -> float:
@@ -282,3 +289,32 @@ def size_from_boxes(sign_class: str, cams: list[Camera], boxes: np.ndarray, cent
     if not ok.any():
         return float(np.median(catalogue.STANDARD_SIZES_M[sign_class]))
     return float(np.median(seen[ok] / predicted[ok]))
+
+
+def measured_edges(cams: list[Camera], boxes: np.ndarray, border_px: float = 1.0) -> np.ndarray:
+    """Which edges of ``boxes [V, 4]`` show the plate's outline: ``[V, 4]`` bool, False for an
+    edge on (within ``border_px`` of) its photo's border, where the plate runs out of the photo
+    and the box is cut, not fitted."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    w = np.array([c.width for c in cams], dtype=np.float64)
+    h = np.array([c.height for c in cams], dtype=np.float64)
+    return np.stack([boxes[:, 0] > border_px, boxes[:, 1] > border_px,
+                     boxes[:, 2] < w - 1 - border_px, boxes[:, 3] < h - 1 - border_px], axis=1)
+
+
+def plate_box_rms_px(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre, normal, size_m: float) -> float:
+    """How well (RMS px over the measured edges) one plate of the class, at ``centre`` facing
+    ``normal`` with ``size_m``, predicts the boxes: about a pixel for a true sign, far more for
+    boxes of different objects thrown together. With four views or more the worst-fitting view
+    is left out, so that one odd box (an occlusion, two plates in one box) does not condemn a
+    sign the others agree on. NaN when no edge is measured."""
+    yaw = float(np.arctan2(normal[1], normal[0]))
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    model = PlateResiduals(sign_class, CameraStack(cams), boxes, False, yaw, box_sigma_px=1.0)
+    r2 = model.box_residual(np.array([*np.asarray(centre, dtype=np.float64), size_m])).reshape(-1, 4) ** 2
+    measured = model.measured.reshape(-1, 4)
+    per_view, edges = r2.sum(axis=1), measured.sum(axis=1)
+    keep = edges > 0
+    if keep.sum() >= 4:
+        keep[np.argmax(np.where(keep, per_view / np.maximum(edges, 1), -1.0))] = False
+    return float(np.sqrt(per_view[keep].sum() / edges[keep].sum())) if keep.any() else float("nan")

@@ -72,4 +72,5 @@ def placed_sign(props: dict, matrix, where: str = "sign", blend=None) -> Sign:
         texture=text("texture", ""), center=pose.center, normal=pose.normal, yaw_deg=pose.yaw_deg,
         size_m=number("size_m"), score=number("score", 0.0), views=texts("views"),
         n_points=int(number("n_points", 0)), residual_m=number("residual_m", 0.0), quality=quality,
-        pole_base=pose.center - [0.0, 0.0, pole_length], source=source)
+        pole_base=pose.center - [0.0, 0.0, pole_length], source=source,
+        box_rms_px=number("box_rms_px") if "box_rms_px" in props else None)

@@ -59,16 +59,21 @@ def run_benchmark(scene: Path, checkpoint: str, python: str | None = None, score
     end = time.perf_counter()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     placed = time.perf_counter()
-    place_signs(bpy.context.scene, inventory)
+    placed_inventory = job.to_place()
+    place_signs(bpy.context.scene, placed_inventory)
     placed = time.perf_counter() - placed
     photos = len(job.poses.cameras)
     detect_s = entered.get("locate", end) - entered.get("detect", start)
     locate_s = end - entered.get("locate", end)
-    errors = sign_errors(inventory.signs, truth, inventory.georef, findable=findable_signs(truth))
+    # Scored as the user sees the result: the signs placed (doubtful ones are left out).
+    errors = sign_errors(placed_inventory.signs, truth, inventory.georef, findable=findable_signs(truth))
+    everything = sign_errors(inventory.signs, truth, inventory.georef, findable=findable_signs(truth))
     return {
         **errors,
+        "doubtful_not_placed": len(inventory.signs) - len(placed_inventory.signs),
+        "with_doubtful": {k: everything[k] for k in ("signs_placed", "signs_matched", "recall", "precision")},
         "detections": len(job.detections),
-        "low_support": sum("low_support" in s.quality for s in inventory.signs),
+        "low_support": sum("low_support" in s.quality for s in placed_inventory.signs),
         "seconds": {"total": end - start + placed, "detect": detect_s, "locate": locate_s, "place": placed,
                     "start_up": entered.get("detect", end) - start},
         "seconds_per_photo_detect": detect_s / max(photos, 1),
@@ -118,6 +123,8 @@ def format_table(r: dict) -> str:
          f"{r['signs_true']} / {r['signs_findable']} / {r['signs_placed']} / {r['signs_matched']}", ""),
         ("sign recall (findable)", pct(r["recall"]), f">= 95 %: {mark('recall')}"),
         ("sign precision", pct(r["precision"]), f">= 95 %: {mark('precision')}"),
+        ("doubtful signs not placed (recall / precision with them)",
+         f"{r['doubtful_not_placed']} ({pct(r['with_doubtful']['recall'])} / {pct(r['with_doubtful']['precision'])})", ""),
         ("template right (class, size, artwork)", pct(r["template_accuracy"]), ""),
         ("size right", pct(r["size_accuracy"]), f">= 95 %: {mark('size')}"),
         ("centre error median / p95 (cm)", f"{f(c['median'])} / {f(c['p95'])}",

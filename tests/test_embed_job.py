@@ -1,0 +1,28 @@
+"""What Detect & Embed places out of its inventory: doubtful signs only when asked."""
+
+import numpy as np
+
+from roadsign_addon.core.embed import EmbedJob, EmbedSettings
+from roadsign_addon.core.georef import Georeference
+from roadsign_addon.core.inventory import DOUBTFUL_FLAGS, Inventory, Sign
+
+
+def sign(n, quality):
+    return Sign(f"sign-{n:04d}", "mandatory", "mandatory-060-bicycle", "bicycle", np.array([n, 0.0, 2.2]),
+                np.array([1.0, 0.0, 0.0]), 0.0, 0.6, 0.9, ["a.jpg", "b.jpg"], 20, 0.01, list(quality))
+
+
+def job_with(signs, **settings):
+    job = EmbedJob(None, None, "python", "weights.pt", None, EmbedSettings(**settings))
+    job.inventory = Inventory(Georeference(None, [0.0, 0.0, 0.0]), signs, [])
+    return job
+
+
+def test_doubtful_signs_stay_in_the_inventory_but_are_not_placed_unless_asked():
+    signs = [sign(1, []), sign(2, ["low_support"]), sign(3, ["boxes_disagree"]),
+             sign(4, ["weak_detections", "low_support"])]
+    assert [s.doubtful for s in signs] == [False, False, True, True] and len(DOUBTFUL_FLAGS) == 2
+    job = job_with(signs)
+    assert [s.id for s in job.to_place().signs] == ["sign-0001", "sign-0002"]
+    assert len(job.inventory.signs) == 4
+    assert [s.id for s in job_with(signs, place_doubtful=True).to_place().signs] == [s.id for s in signs]
