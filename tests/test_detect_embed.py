@@ -255,12 +255,13 @@ def test_the_panel_and_its_settings_are_registered(scene):
 
 
 def test_the_default_checkpoint_is_the_checkout_weights_when_present(tmp_path, monkeypatch):
-    from roadsign_addon.blender import preferences
+    import roadsign_addon
+    from roadsign_addon.core.worker_client import default_checkpoint
 
-    monkeypatch.setattr(preferences, "checkout_root", lambda: tmp_path)
-    assert preferences.default_checkpoint() == ""
+    monkeypatch.setattr(roadsign_addon, "checkout_root", lambda: tmp_path)
+    assert default_checkpoint() == ""
     weights = tmp_path / "training" / "weights" / "default.pt"
     weights.parent.mkdir(parents=True)
     weights.write_bytes(b"")
-    assert preferences.default_checkpoint() == str(weights)
+    assert default_checkpoint() == str(weights)
     assert detect_embed.detector_paths(bpy.context, "py", "")[1] == str(weights)

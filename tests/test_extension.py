@@ -106,7 +106,8 @@ def test_register_and_unregister_twice():
 def test_preferences_default_to_the_checkout_venv():
     import addon_utils
 
-    from roadsign_addon.blender.preferences import ADDON_PACKAGE, addon_preferences, default_checkpoint
+    from roadsign_addon.blender.preferences import ADDON_PACKAGE, addon_preferences
+    from roadsign_addon.core.worker_client import default_checkpoint
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     assert ADDON_PACKAGE == "roadsign_addon"

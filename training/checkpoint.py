@@ -125,7 +125,7 @@ def given_or_default_checkpoint(given: str | None) -> str:
     the checkout); an InputError naming ``--checkpoint`` when neither is there."""
     if given:
         return os.fspath(given)
-    from roadsign_addon.blender.preferences import DEFAULT_CHECKPOINT, default_checkpoint
+    from roadsign_addon.core.worker_client import DEFAULT_CHECKPOINT, default_checkpoint
 
     found = default_checkpoint()
     if not found:

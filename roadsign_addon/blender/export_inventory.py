@@ -24,7 +24,7 @@ def scene_inventory(scene):
     from ..core.georef import Georeference
     from ..core.inventory import Inventory
     from ..core.placed_inventory import placed_sign
-    from .placement import ID_KEY, PLACED_MATRIX_KEY, _world_matrix
+    from .placement import ID_KEY, PLACED_MATRIX_KEY, world_matrix
     from .scene_georef import scene_georeference
 
     georef = scene_georeference(scene) or Georeference(None, [0.0, 0.0, 0.0])
@@ -34,7 +34,7 @@ def scene_inventory(scene):
             continue
         seen.add(obj[ID_KEY])
         props = {k: _plain(obj[k]) for k in obj.keys()}
-        signs.append(placed_sign(props, _world_matrix(obj), f'object "{obj.name}"', bpy.data.filepath or None))
+        signs.append(placed_sign(props, world_matrix(obj), f'object "{obj.name}"', bpy.data.filepath or None))
     return Inventory(georef, signs)
 
 

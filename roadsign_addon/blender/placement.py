@@ -98,37 +98,37 @@ def place_signs(scene: bpy.types.Scene, inventory, templates_blend=catalogue.TEM
                              [s.yaw_deg for s in signs], ids)  # [N, 4, 4]
     lengths = [pole_length(s) for s in signs]
     placed, objects, extensions = _scene_signs(scene)
-    rejections = _remembered(scene, REJECTIONS_KEY)
+    rejections = remembered_signs(scene, REJECTIONS_KEY)
     present = {p.id for p in placed}
     known = {r.id for r in rejections}
-    deleted = [r for r in _remembered(scene, PLACED_KEY) if r.id not in present and r.id not in known]
+    deleted = [r for r in remembered_signs(scene, PLACED_KEY) if r.id not in present and r.id not in known]
     rejections += deleted
     plan = reconcile(placed + rejections, signs, radius_m)
 
     # --- writing ---
     writes = [(k, d) for k, d in enumerate(plan.decisions) if d.action in (ADD, UPDATE)]
-    collections = _link_templates(templates_blend, {d.sign.template for _, d in writes})
+    collections = link_templates(templates_blend, {d.sign.template for _, d in writes})
     if store_frame:
         store_georeference(scene, inventory.georef)
-    class_collections = _class_collections(scene)
-    poles = _cached(_pole)
+    collection_of_class = class_collections(scene)
+    poles = _cached(template_pole)
     for k, d in writes:
         obj = objects.get(d.id)
-        home = class_collections(d.sign.sign_class)
+        home = collection_of_class(d.sign.sign_class)
         if obj is None:
             obj = bpy.data.objects.new(d.id, None)
             obj.empty_display_size = EMPTY_SIZE_M
             home.objects.link(obj)
         _write_sign(obj, d.id, d.sign, collections[d.sign.template], matrices[k], lengths[k])
-        _fit_pole(obj, poles(collections[d.sign.template]), lengths[k], extensions.get(obj.name, []), home)
+        fit_pole(obj, poles(collections[d.sign.template]), lengths[k], extensions.get(obj.name, []), home)
 
     # The register of what this run leaves in the scene: kept and stale signs as they were.
     placed_by_id = {p.id: p for p in placed}
     register = [(d.id, d.sign.sign_class, d.sign.center) for _, d in writes]
     untouched = [d.id for d in plan.decisions if d.action == KEEP] + list(plan.stale)
     register += [(i, placed_by_id[i].sign_class, placed_by_id[i].placed_position) for i in untouched]
-    scene[PLACED_KEY] = _remembered_property(register)
-    scene[REJECTIONS_KEY] = _remembered_property([(r.id, r.sign_class, r.placed_position) for r in rejections])
+    scene[PLACED_KEY] = remembered_property(register)
+    scene[REJECTIONS_KEY] = remembered_property([(r.id, r.sign_class, r.placed_position) for r in rejections])
     scene[STALE_KEY] = list(plan.stale)
 
     if report is not None:
@@ -227,11 +227,11 @@ def _check_templates(path: Path, signs) -> None:
             raise InputError(path, f'collection "{tid}"', "the template is not in this file; rebuild it")
 
 
-def _object_error(obj, key: str, message: str) -> InputError:
+def object_error(obj, key: str, message: str) -> InputError:
     return InputError(_blend_path(), f'object "{obj.name}" property "{key}"', message)
 
 
-def _numbers(owner_error, value, n: int) -> np.ndarray:
+def numbers_property(owner_error, value, n: int) -> np.ndarray:
     values = value.to_list() if hasattr(value, "to_list") else value
     try:
         out = np.array(values, dtype=np.float64).reshape(n)
@@ -242,7 +242,7 @@ def _numbers(owner_error, value, n: int) -> np.ndarray:
     return out
 
 
-def _text(owner_error, value) -> str:
+def text_property(owner_error, value) -> str:
     if not isinstance(value, str):
         raise owner_error(f"expected text, found {value!r}")
     return value
@@ -250,12 +250,12 @@ def _text(owner_error, value) -> str:
 
 # --- the scene's state ---
 
-def _world_matrix(obj) -> np.ndarray:
+def world_matrix(obj) -> np.ndarray:
     """``obj``'s world matrix [4, 4] from its own transform and its parents', so a move made
     from Python (no depsgraph update since) counts as well as one made in the viewport."""
     M = np.array(obj.matrix_basis, dtype=np.float64)
     if obj.parent is not None:
-        M = _world_matrix(obj.parent) @ np.array(obj.matrix_parent_inverse, dtype=np.float64) @ M
+        M = world_matrix(obj.parent) @ np.array(obj.matrix_parent_inverse, dtype=np.float64) @ M
     return M
 
 
@@ -273,25 +273,25 @@ def _scene_signs(scene):
             extensions.setdefault(obj.parent.name, []).append(obj)
         if ID_KEY not in obj:
             continue
-        sign_id = _text(lambda message: _object_error(obj, ID_KEY, message), obj[ID_KEY])
+        sign_id = text_property(lambda message: object_error(obj, ID_KEY, message), obj[ID_KEY])
         if sign_id in objects:
             continue  # a copy of a placed sign the user made: theirs, see the module's description
 
         def state(key, parse, *args):
             if key not in obj:
-                raise _object_error(obj, key, "missing: the sign's placement state is gone; "
+                raise object_error(obj, key, "missing: the sign's placement state is gone; "
                                               "delete the sign to have it placed anew")
-            return parse(lambda message: _object_error(obj, key, message), obj[key], *args)
+            return parse(lambda message: object_error(obj, key, message), obj[key], *args)
 
-        placed_matrix = state(PLACED_MATRIX_KEY, _numbers, 16).reshape(4, 4)
-        placed_template = state(PLACED_TEMPLATE_KEY, _text)
-        world = _world_matrix(obj)
+        placed_matrix = state(PLACED_MATRIX_KEY, numbers_property, 16).reshape(4, 4)
+        placed_template = state(PLACED_TEMPLATE_KEY, text_property)
+        world = world_matrix(obj)
         moved, scaled = hand_edits(world, placed_matrix)
         template_now = _template_shown(obj)
         objects[sign_id] = obj
         placed.append(PlacedSign(
-            id=sign_id, sign_class=state(PLACED_CLASS_KEY, _text),
-            placed_position=state(PLACED_CENTER_KEY, _numbers, 3),
+            id=sign_id, sign_class=state(PLACED_CLASS_KEY, text_property),
+            placed_position=state(PLACED_CENTER_KEY, numbers_property, 3),
             template=template_now, position=world[:3, 3], yaw_deg=sign_from_matrix(world).yaw_deg,
             placed_template=placed_template, placed_yaw_deg=sign_from_matrix(placed_matrix).yaw_deg,
             edited=moved,
@@ -300,7 +300,7 @@ def _scene_signs(scene):
     return placed, objects, extensions
 
 
-def _remembered(scene, key: str) -> list[PlacedSign]:
+def remembered_signs(scene, key: str) -> list[PlacedSign]:
     """A remembered list of ``{id, class, position}`` on the scene, as rejections."""
     if key not in scene:
         return []
@@ -316,12 +316,12 @@ def _remembered(scene, key: str) -> list[PlacedSign]:
             _blend_path(), f'scene "{scene.name}" property "{key}"[{i}]', message)
         if not isinstance(item, dict) or not {"id", "class", "position"} <= set(item):
             raise error(f"expected {{id, class, position}}, found {item!r}")
-        out.append(PlacedSign(id=_text(error, item["id"]), sign_class=_text(error, item["class"]),
-                              placed_position=_numbers(error, item["position"], 3), rejected=True))
+        out.append(PlacedSign(id=text_property(error, item["id"]), sign_class=text_property(error, item["class"]),
+                              placed_position=numbers_property(error, item["position"], 3), rejected=True))
     return out
 
 
-def _remembered_property(rows) -> list[dict]:
+def remembered_property(rows) -> list[dict]:
     return [{"id": i, "class": c, "position": [float(v) for v in p]} for i, c, p in rows]
 
 
@@ -338,7 +338,7 @@ def _library(path: Path):
     return None
 
 
-def _link_templates(path: Path, names: set) -> dict:
+def link_templates(path: Path, names: set) -> dict:
     """Template collections ``{id: Collection}`` linked from ``path``: one library, reused."""
     lib = _library(path)
     out = {}
@@ -361,7 +361,7 @@ def _link_templates(path: Path, names: set) -> dict:
     return out
 
 
-def _class_collections(scene):
+def class_collections(scene):
     """A function giving the child collection of "Road Signs" for a class (made on first use)."""
     root = next((c for c in scene.collection.children_recursive if c.get(ROLE_KEY) == "signs"), None)
     by_class = {}
@@ -398,7 +398,7 @@ def _cached(function):
     return once
 
 
-def _pole(collection):
+def template_pole(collection):
     """The template's pole: its mesh, the foot [3] in template space, the mesh's length."""
     pole = next((o for o in collection.objects if o.get("part") == "pole"), None)
     if pole is None or pole.type != 'MESH':
@@ -427,7 +427,7 @@ def _write_sign(obj, sign_id, sign, collection, matrix, length) -> None:
         PLACED_CENTER_KEY: [float(v) for v in sign.center], PLACED_CLASS_KEY: sign.sign_class,
         PLACED_TEMPLATE_KEY: sign.template,
         # As Blender holds it (float32), so an untouched sign compares equal on the next run.
-        PLACED_MATRIX_KEY: _world_matrix(obj).ravel().tolist(),
+        PLACED_MATRIX_KEY: world_matrix(obj).ravel().tolist(),
     }
     if sign.box_rms_px is not None and math.isfinite(sign.box_rms_px):
         props["box_rms_px"] = float(sign.box_rms_px)
@@ -453,9 +453,9 @@ def _photo_boxes(source) -> tuple[list[str], list[float]]:
     return photos, boxes
 
 
-def _fit_pole(obj, pole, length: float, extensions: list, home) -> None:
+def fit_pole(obj, pole, length: float, extensions: list, home) -> None:
     """Give ``obj`` the pole extension it needs to reach ``length`` below its centre, or none;
-    ``pole`` is its template's (``_pole``), ``home`` the collection a new extension goes to."""
+    ``pole`` is its template's (``template_pole``), ``home`` the collection a new extension goes to."""
     missing = 0.0 if pole is None else length + pole[1][2]  # the foot's z is negative
     if missing < MIN_EXTENSION_M:
         for ext in extensions:

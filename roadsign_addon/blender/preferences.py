@@ -1,38 +1,13 @@
 """The add-on's preferences: where the detector's Python interpreter and its trained weights are."""
 
-import sys
-
 import bpy
 from bpy.props import StringProperty
 
-from .. import checkout_root
+from ..core.worker_client import default_checkpoint, default_detector_python
 
 # Blender keys add-on preferences by the add-on's package: the top package (``roadsign_addon``
 # in a checkout, ``bl_ext.<repo>.roadsign`` installed), not this ``.blender`` subpackage.
 ADDON_PACKAGE = __package__.rpartition(".")[0]
-
-
-def default_detector_python() -> str:
-    """The project's ``.venv`` interpreter when the add-on runs from a checkout that has one, else ""."""
-    root = checkout_root()
-    if root is None:
-        return ""
-    python = root / ".venv" / ("Scripts/python.exe" if sys.platform == "win32" else "bin/python")
-    return str(python) if python.exists() else ""
-
-
-# The weights shipped with the project, relative to the checkout.
-DEFAULT_CHECKPOINT = "training/weights/default.pt"
-
-
-def default_checkpoint() -> str:
-    """The project's default detector weights when the add-on runs from a checkout holding
-    them, else ""."""
-    root = checkout_root()
-    if root is None:
-        return ""
-    path = root / DEFAULT_CHECKPOINT
-    return str(path) if path.is_file() else ""
 
 
 class RoadSignPreferences(bpy.types.AddonPreferences):

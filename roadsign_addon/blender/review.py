@@ -93,7 +93,7 @@ def mark_hand_edit(obj) -> bool:
     placed = _placed_matrix(obj)
     if placed is None:
         return bool(obj.get(EDITED_KEY, False))
-    moved, scaled = hand_edits(placement._world_matrix(obj), placed)
+    moved, scaled = hand_edits(placement.world_matrix(obj), placed)
     edited = moved or scaled
     if bool(obj.get(EDITED_KEY, False)) != edited:
         obj[EDITED_KEY] = edited
@@ -327,15 +327,15 @@ def reject_sign(scene, obj) -> bool:
     user) stays in the scene: that copy then stands for the sign and nothing is remembered."""
     sign_id = str(obj[ID_KEY])
     copies = [o for o in scene.objects if o != obj and o.get(ID_KEY) == sign_id]
-    register = placement._remembered(scene, PLACED_KEY)        # both checked before any change
-    rejections = placement._remembered(scene, REJECTIONS_KEY)
+    register = placement.remembered_signs(scene, PLACED_KEY)        # both checked before any change
+    rejections = placement.remembered_signs(scene, REJECTIONS_KEY)
     entry = next((r for r in register if r.id == sign_id), None)
     if entry is not None:
         sign_class, position = entry.sign_class, entry.placed_position
     else:
-        error = lambda message: placement._object_error(obj, PLACED_CENTER_KEY, message)  # noqa: E731
-        position = placement._numbers(error, obj.get(PLACED_CENTER_KEY), 3)
-        sign_class = placement._text(lambda m: placement._object_error(obj, PLACED_CLASS_KEY, m),
+        error = lambda message: placement.object_error(obj, PLACED_CENTER_KEY, message)  # noqa: E731
+        position = placement.numbers_property(error, obj.get(PLACED_CENTER_KEY), 3)
+        sign_class = placement.text_property(lambda m: placement.object_error(obj, PLACED_CLASS_KEY, m),
                                      obj.get(PLACED_CLASS_KEY))
     extensions = [o for o in obj.children if o.get(PART_KEY) == POLE_EXTENSION]
     bpy.data.batch_remove([obj, *extensions])
@@ -345,9 +345,9 @@ def reject_sign(scene, obj) -> bool:
         return False
     if all(r.id != sign_id for r in rejections):
         rejections.append(PlacedSign(id=sign_id, sign_class=sign_class, placed_position=position))
-    scene[REJECTIONS_KEY] = placement._remembered_property(
+    scene[REJECTIONS_KEY] = placement.remembered_property(
         [(r.id, r.sign_class, r.placed_position) for r in rejections])
-    scene[PLACED_KEY] = placement._remembered_property(
+    scene[PLACED_KEY] = placement.remembered_property(
         [(r.id, r.sign_class, r.placed_position) for r in register if r.id != sign_id])
     return True
 
@@ -384,14 +384,14 @@ def swap_template(scene, obj, template_id: str) -> None:
     with bpy.data.libraries.load(str(path), link=True) as (data_from, _):
         if template_id not in data_from.collections:
             raise InputError(path, f'collection "{template_id}"', "the template is not in this file; rebuild it")
-    collection = placement._link_templates(path, {template_id})[template_id]
+    collection = placement.link_templates(path, {template_id})[template_id]
     length = float(obj.get("pole_length_m", catalogue.MOUNT_HEIGHT_M))
     obj.instance_type = 'COLLECTION'
     obj.instance_collection = collection
     for key, value in (("class", tpl.sign_class), ("template", tpl.id), ("texture", tpl.texture),
                        ("size_m", float(tpl.size_m))):
         obj[key] = value
-    home = placement._class_collections(scene)(tpl.sign_class)
+    home = placement.class_collections(scene)(tpl.sign_class)
     for col in list(obj.users_collection):
         if col != home and col.get(placement.ROLE_KEY) in catalogue.SIGN_CLASSES:
             col.objects.unlink(obj)
@@ -406,8 +406,8 @@ def _set_pole_length(obj, length: float) -> None:
     extensions = [o for o in obj.children if o.get(PART_KEY) == POLE_EXTENSION]
     home = obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection
     col = obj.instance_collection
-    pole = placement._pole(col) if col is not None else None
-    placement._fit_pole(obj, pole, length, extensions, home)
+    pole = placement.template_pole(col) if col is not None else None
+    placement.fit_pole(obj, pole, length, extensions, home)
     obj["pole_length_m"] = float(length)
 
 
@@ -456,7 +456,7 @@ def snap_upright(scene, obj) -> float | None:
     mesh has ground below it, make its pole reach that ground; returns the ground height or None."""
     from mathutils import Matrix
 
-    M = _upright(placement._world_matrix(obj))
+    M = _upright(placement.world_matrix(obj))
     obj.matrix_world = Matrix(M.tolist())
     centre = M[:3, 3]
     ground = ground_below(scene, centre[:2], centre[2] + GROUND_SEARCH_ABOVE_M)
@@ -514,7 +514,7 @@ def refit_placed_sign(scene, obj, pose_file: str):
     shift, _ = scene_shift(scene, poses.georef, pose_file, "georeference", "the cameras")
     offset = shift[:3, 3]                               # the pose file's local frame -> the scene's
     photos, boxes = _sign_boxes(obj)
-    M = placement._world_matrix(obj)
+    M = placement.world_matrix(obj)
     pose = sign_from_matrix(M)
     cameras = {c.name: c for c in poses.cameras}
     fit = refit_sign(str(obj.get("class")), cameras, photos, boxes, pose.center - offset, pose.yaw_deg,

@@ -17,6 +17,7 @@ import os
 import queue
 import re
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -51,6 +52,28 @@ def worker_command(python: str, checkpoint: str | None, device: str = "auto"):
     if root is not None:
         env["PYTHONPATH"] = str(root)   # Blender's own PYTHONPATH would confuse another interpreter
     return argv, (str(root) if root is not None else None), env
+
+
+# The weights shipped with the project, relative to the checkout.
+DEFAULT_CHECKPOINT = "training/weights/default.pt"
+
+
+def _in_checkout(relative: str) -> str:
+    """``relative`` inside the checkout the add-on runs from, where it is there, else ""."""
+    from .. import checkout_root
+
+    root = checkout_root()
+    return str(root / relative) if root is not None and (root / relative).exists() else ""
+
+
+def default_detector_python() -> str:
+    """The project's ``.venv`` interpreter when the add-on runs from a checkout that has one, else ""."""
+    return _in_checkout(".venv/Scripts/python.exe" if sys.platform == "win32" else ".venv/bin/python")
+
+
+def default_checkpoint() -> str:
+    """The project's default detector weights when the add-on runs from a checkout holding them, else ""."""
+    return _in_checkout(DEFAULT_CHECKPOINT)
 
 
 class DetectorWorker:
