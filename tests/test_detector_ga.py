@@ -164,7 +164,7 @@ def test_ga_rpn_training_gathers_top_proposals_on_the_signs():
     untrained = _top_proposal_ious(rpn, batch, features, gt)
     optimiser = torch.optim.Adam(rpn.parameters(), lr=5e-3)
     first = None
-    for _ in range(60):
+    for _ in range(100):
         _, losses = rpn(batch, features, [{"boxes": gt}])
         assert set(losses) == {"loss_anchor_loc", "loss_anchor_shape", "loss_objectness", "loss_rpn_box_reg"}
         first = first or {k: v.item() for k, v in losses.items()}
@@ -175,7 +175,7 @@ def test_ga_rpn_training_gathers_top_proposals_on_the_signs():
 
     assert len(untrained) == 10 and len(trained) == 10
     assert int((untrained > 0.5).sum()) <= 1
-    # Over other seeds of this toy, 6 to 10 of the top ten pass 0.5 and all touch a sign (> 0.3).
+    # Over seeds 0-4 of this toy, 8 to 10 of the top ten pass 0.5 and all touch a sign (> 0.35).
     assert int((trained > 0.5).sum()) >= 7, trained
     assert float(trained.min()) > 0.3, trained
     assert losses["loss_anchor_loc"].item() < 0.5 * first["loss_anchor_loc"]

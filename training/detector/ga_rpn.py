@@ -24,8 +24,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models.detection import _utils as det_utils
 from torchvision.models.detection.image_list import ImageList
-from torchvision.ops import DeformConv2d, batched_nms, box_iou, clip_boxes_to_image, remove_small_boxes
+from torchvision.ops import batched_nms, box_iou, clip_boxes_to_image, remove_small_boxes
 
+from .deform_conv import DeformConv3x3
 from .ga_losses import bounded_iou_loss, sigmoid_focal_loss
 
 
@@ -40,7 +41,7 @@ class FeatureAdaption(nn.Module):
         super().__init__()
         kernel = 3
         self.conv_offset = nn.Conv2d(2, deformable_groups * 2 * kernel * kernel, 1, bias=False)
-        self.conv_adaption = DeformConv2d(in_channels, out_channels, kernel, padding=1)
+        self.conv_adaption = DeformConv3x3(in_channels, out_channels, kernel, padding=1)
         nn.init.normal_(self.conv_offset.weight, std=0.1)
         nn.init.normal_(self.conv_adaption.weight, std=0.01)
         nn.init.zeros_(self.conv_adaption.bias)
