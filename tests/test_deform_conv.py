@@ -7,7 +7,7 @@ import torch
 from torchvision.ops import DeformConv2d, deform_conv2d
 
 from training.detector import deform_conv
-from training.detector.deform_conv import DeformConv3x3, deform_conv3x3
+from training.detector.deform_conv import DeformConv3x3, deform_conv3x3, deform_conv3x3_at
 
 
 def random_case(n=2, c=8, h=7, w=9, groups=4, c_out=5, spread=3.0, seed=0):
@@ -37,6 +37,16 @@ def test_maps_one_pixel_wide_or_high_sample_correctly():
         x, offset, weight, bias = random_case(h=h, w=w, spread=0.7)
         torch.testing.assert_close(deform_conv3x3(x, offset, weight, bias),
                                    deform_conv2d(x, offset, weight, bias, padding=1))
+
+
+def test_at_chosen_cells_it_gives_the_dense_result_there():
+    x, offset, weight, bias = random_case(h=6, w=11)
+    dense = deform_conv3x3(x, offset, weight, bias)
+    cells = torch.tensor([0, 5, 10, 11, 37, 65])          # corners, an edge, the middle
+    for i in range(2):
+        at = deform_conv3x3_at(x[i], offset[i], weight, bias, cells)
+        torch.testing.assert_close(at, dense[i].reshape(5, -1)[:, cells])
+    assert deform_conv3x3_at(x[0], offset[0], weight, bias, cells[:0]).shape == (5, 0)
 
 
 def test_zero_offsets_are_a_plain_convolution():

@@ -196,6 +196,38 @@ def test_proposals_come_only_from_cells_whose_location_score_passes_the_filter()
         assert len(rpn(batch, features)[0][0]) == 0
 
 
+def test_inference_adapts_features_only_where_located_and_proposes_as_the_dense_head_does():
+    torch.manual_seed(0)
+    channels = 32
+    image, gt = _toy_image(seed=0)
+    batch = ImageList(torch.stack([image, image.flip(-1)]), [(128, 128)] * 2)
+    with torch.no_grad():
+        features = _random_pyramid(channels)(batch.tensors)
+    rpn = GuidedAnchorRPN(in_channels=channels, feat_channels=channels).eval()
+    with torch.no_grad():
+        # A location branch that passes the filter at some cells of each level only.
+        rpn.head.conv_loc.weight.normal_(std=0.1)
+        rpn.head.conv_loc.bias.fill_(math.log(0.01 / 0.99))
+        levels = list(features.values())
+        loc, _, obj_sparse, deltas_sparse = rpn.head(levels, rpn.loc_filter_thr)
+        _, _, obj_dense, deltas_dense = rpn.head(levels)
+        kept_fraction = []
+        for l, a, b, da, db in zip(loc, obj_sparse, obj_dense, deltas_sparse, deltas_dense):
+            kept = torch.sigmoid(l) > rpn.loc_filter_thr                       # [N, 1, H, W]
+            kept_fraction.append(float(kept.float().mean()))
+            torch.testing.assert_close(a[kept], b[kept], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(da[kept.expand_as(da)], db[kept.expand_as(db)], rtol=1e-5, atol=1e-5)
+            assert not a[~kept].any() and not da[~kept.expand_as(da)].any()
+        assert 0.05 < sum(kept_fraction) / len(kept_fraction) < 0.95, kept_fraction
+        sparse = rpn(batch, features)[0]
+        dense_head = rpn.head.forward
+        rpn.head.forward = lambda feats, only_above=None: dense_head(feats)
+        dense = rpn(batch, features)[0]
+    assert [len(b) for b in sparse] == [len(b) for b in dense] and len(sparse[0]) > 0
+    for a, b in zip(sparse, dense):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
+
+
 def test_faster_rcnn_with_guided_anchoring_trains_a_step_and_detects():
     torch.manual_seed(0)
     backbone = resnet_fpn_backbone(backbone_name="resnet18", weights=None, trainable_layers=5)

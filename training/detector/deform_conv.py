@@ -21,28 +21,49 @@ from torch import Tensor, nn
 BAND_VALUES = 1 << 25   # floats of sampled taps held at once (128 MB in float32)
 
 
+def _checked_groups(x: Tensor, offset: Tensor, weight: Tensor) -> int:
+    c = x.shape[-3]
+    taps = weight.shape[2] * weight.shape[3]
+    if weight.shape[1] != c or offset.shape[-3] % (2 * taps) or offset.shape[-2:] != x.shape[-2:]:
+        raise ValueError(f"deform_conv3x3: features {tuple(x.shape)}, offsets {tuple(offset.shape)} and "
+                         f"weight {tuple(weight.shape)} do not fit (stride 1, same-size output)")
+    groups = offset.shape[-3] // (2 * taps)
+    if c % groups:
+        raise ValueError(f"deform_conv3x3: {c} channels do not split into {groups} offset groups")
+    return groups
+
+
+def _tap_grid(rows: Tensor, cols: Tensor, off: Tensor, kh: int, kw: int, padding: int, h: int, w: int) -> Tensor:
+    """Where each tap samples, as grid_sample's coordinates [..., taps, *cells, 2]: output cells
+    at ``rows`` / ``cols`` (shaped as the cells: [H, 1] and [1, W], or [P]), their offsets
+    ``off`` [..., taps, *cells, 2]."""
+    taps = kh * kw
+    shape = (taps,) + (1,) * rows.dim()
+    tap_y = torch.arange(kh, dtype=off.dtype, device=off.device).repeat_interleave(kw).view(shape)
+    tap_x = torch.arange(kw, dtype=off.dtype, device=off.device).repeat(kh).view(shape)
+    # grid_sample's coordinates with align_corners=False: pixel y sits at (2 y + 1) / h - 1
+    # (a map one pixel high included).
+    gy = (rows - padding + tap_y + off[..., 0]) * (2.0 / h) + (1.0 / h - 1.0)
+    gx = (cols - padding + tap_x + off[..., 1]) * (2.0 / w) + (1.0 / w - 1.0)
+    return torch.stack((gx, gy), dim=-1)
+
+
+def _sample(source: Tensor, grid: Tensor) -> Tensor:
+    return F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 def deform_conv3x3(x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None = None,
                    padding: int = 1) -> Tensor:
     """x [N, C, H, W], offset [N, 2 * G * kh * kw, H, W], weight [C_out, C, kh, kw] -> [N, C_out, H, W]."""
+    groups = _checked_groups(x, offset, weight)
     n, c, h, w = x.shape
-    c_out, c_in, kh, kw = weight.shape
+    c_out, _, kh, kw = weight.shape
     taps = kh * kw
-    if c_in != c or offset.shape[1] % (2 * taps) or offset.shape[2:] != x.shape[2:]:
-        raise ValueError(f"deform_conv3x3: features {tuple(x.shape)}, offsets {tuple(offset.shape)} and "
-                         f"weight {tuple(weight.shape)} do not fit (stride 1, same-size output)")
-    groups = offset.shape[1] // (2 * taps)
-    if c % groups:
-        raise ValueError(f"deform_conv3x3: {c} channels do not split into {groups} offset groups")
-    off = offset.view(n, groups, taps, 2, h, w)
-    tap_y = torch.arange(kh, dtype=x.dtype, device=x.device).repeat_interleave(kw).view(1, 1, taps, 1, 1)
-    tap_x = torch.arange(kw, dtype=x.dtype, device=x.device).repeat(kh).view(1, 1, taps, 1, 1)
-    rows = torch.arange(h, dtype=x.dtype, device=x.device).view(1, 1, 1, h, 1)
-    cols = torch.arange(w, dtype=x.dtype, device=x.device).view(1, 1, 1, 1, w)
-    # grid_sample's coordinates with align_corners=False: pixel y sits at (2 y + 1) / h - 1
-    # (a map one pixel high included).
-    gy = (rows - padding + tap_y + off[:, :, :, 0]) * (2.0 / h) + (1.0 / h - 1.0)
-    gx = (cols - padding + tap_x + off[:, :, :, 1]) * (2.0 / w) + (1.0 / w - 1.0)
-    grid = torch.stack((gx, gy), dim=-1).view(n * groups, taps, h, w, 2)
+    # [N, G, taps, H, W, 2]: offsets are stored (dy, dx) per tap, per group.
+    off = offset.view(n, groups, taps, 2, h, w).permute(0, 1, 2, 4, 5, 3)
+    rows = torch.arange(h, dtype=x.dtype, device=x.device).view(h, 1)
+    cols = torch.arange(w, dtype=x.dtype, device=x.device).view(1, w)
+    grid = _tap_grid(rows, cols, off, kh, kw, padding, h, w).view(n * groups, taps, h, w, 2)
     # Channels-last input: each group's channels are read together at every sample point.
     source = x.reshape(n * groups, c // groups, h, w).contiguous(memory_format=torch.channels_last)
     kernel = weight.reshape(c_out, c * taps)
@@ -51,12 +72,30 @@ def deform_conv3x3(x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | Non
     for top in range(0, h, band):
         rows_here = min(band, h - top)
         g = grid[:, :, top:top + rows_here].reshape(n * groups, taps * rows_here, w, 2)
-        sampled = F.grid_sample(source, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         # [N*G, C/G, taps*rows, W] -> [N, C*taps, rows*W], channel-major as the kernel is laid out.
-        sampled = sampled.reshape(n, c * taps, rows_here * w)
+        sampled = _sample(source, g).reshape(n, c * taps, rows_here * w)
         out.append((kernel @ sampled).view(n, c_out, rows_here, w))
     y = out[0] if len(out) == 1 else torch.cat(out, dim=2)
     return y if bias is None else y + bias.view(1, c_out, 1, 1)
+
+
+def deform_conv3x3_at(x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | None, cells: Tensor,
+                      padding: int = 1) -> Tensor:
+    """The same convolution of one image, at some of its output cells only: x [C, H, W], offset
+    [2 * G * kh * kw, H, W], cells [P] flat row-major indices -> [C_out, P]. What inference
+    needs where only a few cells pass a filter (the guided anchors' location threshold)."""
+    groups = _checked_groups(x, offset, weight)
+    c, h, w = x.shape
+    c_out, _, kh, kw = weight.shape
+    taps = kh * kw
+    off = offset.reshape(groups, taps, 2, h * w)[..., cells].permute(0, 1, 3, 2)   # [G, taps, P, 2]
+    rows = torch.div(cells, w, rounding_mode="floor").to(x.dtype)
+    cols = (cells % w).to(x.dtype)
+    grid = _tap_grid(rows, cols, off, kh, kw, padding, h, w)                      # [G, taps, P, 2]
+    source = x.reshape(groups, c // groups, h, w).contiguous(memory_format=torch.channels_last)
+    sampled = _sample(source, grid.reshape(groups, taps * cells.numel(), 1, 2))   # [G, C/G, taps*P, 1]
+    y = weight.reshape(c_out, c * taps) @ sampled.reshape(c * taps, cells.numel())
+    return y if bias is None else y + bias[:, None]
 
 
 class DeformConv3x3(nn.Module):

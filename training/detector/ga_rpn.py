@@ -26,7 +26,7 @@ from torchvision.models.detection import _utils as det_utils
 from torchvision.models.detection.image_list import ImageList
 from torchvision.ops import batched_nms, box_iou, clip_boxes_to_image, remove_small_boxes
 
-from .deform_conv import DeformConv3x3
+from .deform_conv import DeformConv3x3, deform_conv3x3_at
 from .ga_losses import bounded_iou_loss, sigmoid_focal_loss
 
 
@@ -50,6 +50,12 @@ class FeatureAdaption(nn.Module):
         """x: [N, C, H, W] features; shape: [N, 2, H, W] anchor (dw, dh). Returns [N, C_out, H, W]."""
         return F.relu(self.conv_adaption(x, self.conv_offset(shape.detach())))
 
+    def at(self, x: Tensor, shape: Tensor, cells: Tensor) -> Tensor:
+        """The same for one image at some cells: x [C, H, W], shape [2, H, W], cells [P] flat
+        indices -> [C_out, P]."""
+        conv = self.conv_adaption
+        return F.relu(deform_conv3x3_at(x, self.conv_offset(shape[None])[0], conv.weight, conv.bias, cells))
+
 
 class GuidedAnchorHead(nn.Module):
     """The per-level GA-RPN head, one set of weights shared by every FPN level."""
@@ -69,19 +75,45 @@ class GuidedAnchorHead(nn.Module):
         # overwhelming background in the first iterations (RetinaNet's prior).
         nn.init.constant_(self.conv_loc.bias, -math.log((1 - 0.01) / 0.01))
 
-    def forward(self, features: list[Tensor]) -> tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor]]:
+    def forward(self, features: list[Tensor], only_above: float | None = None
+                ) -> tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor]]:
         """features: per level [N, C, H, W]. Returns per level: location logits [N, 1, H, W],
-        shape deltas [N, 2, H, W], objectness logits [N, 1, H, W], box deltas [N, 4, H, W]."""
+        shape deltas [N, 2, H, W], objectness logits [N, 1, H, W], box deltas [N, 4, H, W].
+
+        With ``only_above`` (inference), objectness and box deltas are computed only at the cells
+        whose location probability is above it, the only ones that get an anchor; elsewhere they
+        are 0. Signs are sparse in a tile, so this skips most of the deformable convolution."""
         loc, shape, objectness, deltas = [], [], [], []
         for feature in features:
             x = F.relu(self.conv(feature))
             shape_level = self.conv_shape(x)
-            adapted = self.adaption(x, shape_level)
-            loc.append(self.conv_loc(x))
+            loc_level = self.conv_loc(x)
+            if only_above is None:
+                adapted = self.adaption(x, shape_level)
+                objectness.append(self.conv_cls(adapted))
+                deltas.append(self.conv_reg(adapted))
+            else:
+                objectness_level, deltas_level = self._where_located(x, shape_level, loc_level, only_above)
+                objectness.append(objectness_level)
+                deltas.append(deltas_level)
+            loc.append(loc_level)
             shape.append(shape_level)
-            objectness.append(self.conv_cls(adapted))
-            deltas.append(self.conv_reg(adapted))
         return loc, shape, objectness, deltas
+
+    def _where_located(self, x: Tensor, shape: Tensor, loc: Tensor, threshold: float) -> tuple[Tensor, Tensor]:
+        n, channels, h, w = x.shape
+        objectness = x.new_zeros(n, 1, h, w)
+        deltas = x.new_zeros(n, 4, h, w)
+        for i in range(n):
+            cells = torch.where(torch.sigmoid(loc[i, 0]).reshape(-1) > threshold)[0]
+            if cells.numel() == 0:
+                continue
+            adapted = self.adaption.at(x[i], shape[i], cells)   # [C, P]
+            objectness[i].view(1, -1)[:, cells] = self.conv_cls.weight.view(1, channels) @ adapted + \
+                self.conv_cls.bias[:, None]
+            deltas[i].view(4, -1)[:, cells] = self.conv_reg.weight.view(4, channels) @ adapted + \
+                self.conv_reg.bias[:, None]
+        return objectness, deltas
 
 
 def cell_centres(grid_size: tuple[int, int], stride: float, device=None) -> Tensor:
@@ -279,7 +311,7 @@ class GuidedAnchorRPN(nn.Module):
                 f"the guided-anchoring RPN has {len(self.strides)} strides {self.strides} "
                 f"but the backbone gives {len(feature_list)} feature levels"
             )
-        loc, shape, objectness, deltas = self.head(feature_list)
+        loc, shape, objectness, deltas = self.head(feature_list, None if self.training else self.loc_filter_thr)
         grid_sizes = [tuple(f.shape[-2:]) for f in feature_list]
         num_images = feature_list[0].shape[0]
         device = feature_list[0].device
