@@ -39,7 +39,7 @@ def test_maps_one_pixel_wide_or_high_sample_correctly():
                                    deform_conv2d(x, offset, weight, bias, padding=1))
 
 
-def test_at_chosen_cells_it_gives_the_dense_result_there():
+def test_at_chosen_cells_it_gives_the_dense_result_there(monkeypatch):
     x, offset, weight, bias = random_case(h=6, w=11)
     dense = deform_conv3x3(x, offset, weight, bias)
     cells = torch.tensor([0, 5, 10, 11, 37, 65])          # corners, an edge, the middle
@@ -47,6 +47,9 @@ def test_at_chosen_cells_it_gives_the_dense_result_there():
         at = deform_conv3x3_at(x[i], offset[i], weight, bias, cells)
         torch.testing.assert_close(at, dense[i].reshape(5, -1)[:, cells])
     assert deform_conv3x3_at(x[0], offset[0], weight, bias, cells[:0]).shape == (5, 0)
+    monkeypatch.setattr(deform_conv, "BAND_VALUES", 8 * 9 * 4)   # chunks of 4 cells
+    torch.testing.assert_close(deform_conv3x3_at(x[1], offset[1], weight, bias, cells),
+                               dense[1].reshape(5, -1)[:, cells])
 
 
 def test_zero_offsets_are_a_plain_convolution():

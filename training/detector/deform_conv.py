@@ -6,8 +6,8 @@ outside the map reads zeros corner by corner), computed another way: ``grid_samp
 every tap's samples, and the kernel is applied to all of them as one matrix product. On a CPU
 that is several times faster than torchvision's kernel, its backward pass most of all (the
 guided-anchoring RPN runs it on the finest pyramid level, where it dominated training). Large
-maps go through in bands of rows, so the sampled taps never take more than about
-``BAND_VALUES`` floats.
+maps go through in bands of rows (cells in chunks), so the sampled taps never take more than
+about ``BAND_VALUES`` floats.
 """
 
 from __future__ import annotations
@@ -88,13 +88,19 @@ def deform_conv3x3_at(x: Tensor, offset: Tensor, weight: Tensor, bias: Tensor | 
     c, h, w = x.shape
     c_out, _, kh, kw = weight.shape
     taps = kh * kw
-    off = offset.reshape(groups, taps, 2, h * w)[..., cells].permute(0, 1, 3, 2)   # [G, taps, P, 2]
-    rows = torch.div(cells, w, rounding_mode="floor").to(x.dtype)
-    cols = (cells % w).to(x.dtype)
-    grid = _tap_grid(rows, cols, off, kh, kw, padding, h, w)                      # [G, taps, P, 2]
     source = x.reshape(groups, c // groups, h, w).contiguous(memory_format=torch.channels_last)
-    sampled = _sample(source, grid.reshape(groups, taps * cells.numel(), 1, 2))   # [G, C/G, taps*P, 1]
-    y = weight.reshape(c_out, c * taps) @ sampled.reshape(c * taps, cells.numel())
+    kernel = weight.reshape(c_out, c * taps)
+    flat_offset = offset.reshape(groups, taps, 2, h * w)
+    chunk = max(1, BAND_VALUES // (c * taps))
+    out = [x.new_zeros(c_out, 0)]
+    for start in range(0, cells.numel(), chunk):
+        here = cells[start:start + chunk]
+        off = flat_offset[..., here].permute(0, 1, 3, 2)                         # [G, taps, P, 2]
+        rows = torch.div(here, w, rounding_mode="floor").to(x.dtype)
+        grid = _tap_grid(rows, (here % w).to(x.dtype), off, kh, kw, padding, h, w)  # [G, taps, P, 2]
+        sampled = _sample(source, grid.reshape(groups, taps * here.numel(), 1, 2))  # [G, C/G, taps*P, 1]
+        out.append(kernel @ sampled.reshape(c * taps, here.numel()))
+    y = torch.cat(out, dim=1)
     return y if bias is None else y + bias[:, None]
 
 
