@@ -48,7 +48,6 @@ step: the operator calling it (``bl_options={'UNDO'}``) makes the run one step.
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 import time
@@ -429,7 +428,7 @@ def _write_sign(obj, sign_id, sign, collection, matrix, length) -> None:
         # As Blender holds it (float32), so an untouched sign compares equal on the next run.
         PLACED_MATRIX_KEY: world_matrix(obj).ravel().tolist(),
     }
-    if sign.box_rms_px is not None and math.isfinite(sign.box_rms_px):
+    if sign.box_rms_px is not None:
         props["box_rms_px"] = float(sign.box_rms_px)
     elif "box_rms_px" in obj:
         del obj["box_rms_px"]

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .errors import InputError
-from .inventory import DOUBTFUL_FLAGS
+from .inventory import DOUBTFUL_FLAGS, Inventory
 
 # Where the job's progress fraction goes by stage (the detector takes most of the time).
 STAGES = {"poses": (0.0, 0.03), "ground": (0.03, 0.08), "worker": (0.08, 0.12),
@@ -217,8 +217,6 @@ class EmbedJob:
     def to_place(self):
         """The inventory Detect & Embed places: without the doubtful signs unless the settings
         ask for them."""
-        from .inventory import Inventory
-
         inv = self.inventory
         if self.settings.place_doubtful:
             return inv

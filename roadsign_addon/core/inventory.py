@@ -51,7 +51,7 @@ class Sign:
     angle_spread_deg: float = 0.0
     scores: dict = field(default_factory=dict)   # template choice: class votes, size, texture similarity
     source: list[dict] = field(default_factory=list)  # the detections: photo, box, score
-    box_rms_px: float | None = None   # how far the placed plate's outline misses its boxes (RMS)
+    box_rms_px: float | None = None   # RMS px the placed plate's outline misses its boxes by; None: no edge measured
 
     @property
     def doubtful(self) -> bool:

@@ -265,7 +265,7 @@ def _locate_track(track: SignTrack, detections: list[Detection], cameras: dict[s
         angle_spread_deg=spread,
         scores={"class": class_votes, "size": {f"{s:.2f}": float(abs(s - size_est)) for s in sizes},
                 "texture": texture_scores, "triangulated_points": n_triangulated},
-        box_rms_px=box_rms,
+        box_rms_px=None if np.isnan(box_rms) else box_rms,
         source=[{"photo": detections[i].photo, "box": list(detections[i].box), "score": detections[i].score}
                 for i in members])
 

@@ -30,6 +30,12 @@ from .deform_conv import DeformConv3x3, deform_conv3x3_at
 from .ga_losses import bounded_iou_loss, sigmoid_focal_loss
 
 
+def located(loc_logits: Tensor, threshold: float) -> Tensor:
+    """The cells that get a guided anchor: location probability above ``threshold`` (bool, the
+    logits' shape). One rule for the proposals and for the head that skips the other cells."""
+    return torch.sigmoid(loc_logits.detach()) > threshold
+
+
 class FeatureAdaption(nn.Module):
     """Deformable 3x3 conv whose sampling offsets come from the predicted anchor shape.
 
@@ -105,7 +111,7 @@ class GuidedAnchorHead(nn.Module):
         objectness = x.new_zeros(n, 1, h, w)
         deltas = x.new_zeros(n, 4, h, w)
         for i in range(n):
-            cells = torch.where(torch.sigmoid(loc[i, 0]).reshape(-1) > threshold)[0]
+            cells = torch.where(located(loc[i, 0], threshold).reshape(-1))[0]
             if cells.numel() == 0:
                 continue
             adapted = self.adaption.at(x[i], shape[i], cells)   # [C, P]
@@ -331,7 +337,7 @@ class GuidedAnchorRPN(nn.Module):
         # One guided anchor per cell: the square, resized by the predicted (dw, dh).
         guided = self._shaped(squares, shape_deltas.detach().reshape(-1, 2), num_images)
         guided = guided.reshape(num_images, -1, 4)  # [N, P, 4]
-        kept = torch.sigmoid(loc_logits[..., 0].detach()) > self.loc_filter_thr  # [N, P]
+        kept = located(loc_logits[..., 0], self.loc_filter_thr)  # [N, P]
 
         boxes = self._proposals(guided, objectness_logits.detach(), box_deltas.detach(), kept, level_of_cell,
                                 images.image_sizes)
