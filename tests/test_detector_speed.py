@@ -120,3 +120,78 @@ def test_memory_counts_as_bounded_only_when_the_network_share_does_not_grow_with
     growing = dict(steady, growth_beyond_numpy_mb=900.0)
     assert bench.memory_bounded([steady, small])
     assert not bench.memory_bounded([small, growing])
+
+
+def _photos(folder, sizes):
+    cv2 = pytest.importorskip("cv2")
+    import numpy as np
+
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    for k, (w, h) in enumerate(sizes):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+    return folder
+
+
+def test_photo_tiles_are_cut_on_the_detector_grid_evenly_over_all_photos(tmp_path):
+    from roadsign_addon.core.localize import load_photo
+
+    # 128x64 gives two 64 px cells, 64x64 one, 32x32 none (smaller than a tile): three cells in all
+    folder = _photos(tmp_path / "photos", [(128, 64), (32, 32), (64, 64)])
+    tiles = bench.photo_tiles(folder, 3, 64, "cpu")
+    assert len(tiles) == 3 and all(t.shape == (3, 64, 64) for t in tiles)
+    first, third = load_photo(folder / "000.png"), load_photo(folder / "002.png")
+    expected = [first[:, :64], first[:, 64:], third]
+    for got, want in zip(tiles, expected):
+        assert torch.equal(got, torch.from_numpy(want).permute(2, 0, 1).float() / 255)
+    two = bench.photo_tiles(folder, 2, 64, "cpu")              # the first and the last cell
+    assert torch.equal(two[0], tiles[0]) and torch.equal(two[1], tiles[2])
+    assert len(bench.photo_tiles(folder, 50, 64, "cpu")) == 3  # never more than there are
+
+
+def test_photo_tiles_refuse_a_folder_whose_photos_are_all_smaller_than_a_tile(tmp_path):
+    from roadsign_addon.core.errors import InputError
+
+    folder = _photos(tmp_path / "small", [(32, 32)])
+    with pytest.raises(InputError, match="no photo of at least 64x64"):
+        bench.photo_tiles(folder, 4, 64, "cpu")
+
+
+def test_trained_weights_and_real_tiles_are_timed_per_tile_over_every_batch(tmp_path):
+    from training.checkpoint import save_detector
+    from training.detector.model import build_detector
+
+    torch.set_num_threads(2)
+    torch.manual_seed(7)
+    ga = build_detector("ga", 18, tile=64, num_classes=bench.NUM_CLASSES)
+    ckpt = tmp_path / "ga.pt"
+    save_detector(ckpt, ga, "training.detector.model:build_detector", {"variant": "ga", "depth": 18, "tile": 64},
+                  classes=("warning", "prohibitory", "mandatory"))
+    folder = _photos(tmp_path / "photos", [(128, 128)])
+    r = bench.run_benchmark(depth=18, tile=64, batch=2, warmup=0, repeats=1, seed=3,
+                            weights={"ga": str(ckpt)}, tiles_from=folder, tiles=4)
+    assert r["setup"]["tiles"] == 4 and r["setup"]["batches"] == 2
+    assert r["setup"]["weights"]["ga"] == str(ckpt) and r["setup"]["weights"]["bl_ga"] == "random"
+    inf = r["models"]["ga"]["inference"]
+    assert inf["s_per_tile"] == pytest.approx(inf["s_per_batch_median"] / 2)
+    table = bench.format_table(r)
+    assert "4 tiles of the photos in" in table and f"trained for ga ({ckpt})" in table
+
+
+def test_weights_of_another_variant_or_a_bad_option_are_refused(tmp_path):
+    from roadsign_addon.core.errors import InputError
+    from training.checkpoint import save_detector
+    from training.detector.model import build_detector
+
+    ckpt = tmp_path / "faster.pt"
+    save_detector(ckpt, build_detector("faster", 18, tile=64, num_classes=bench.NUM_CLASSES),
+                  "training.detector.model:build_detector", {"variant": "faster", "depth": 18, "tile": 64},
+                  classes=("warning", "prohibitory", "mandatory"))
+    with pytest.raises(InputError, match="holds faster ResNet-18, not bl_ga ResNet-18"):
+        bench.trained_variants({"bl_ga": str(ckpt)}, 18, "cpu")
+    with pytest.raises(InputError, match="unknown variant 'stock'"):
+        bench.trained_variants({"stock": str(ckpt)}, 18, "cpu")
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    with pytest.raises(InputError, match="expected VARIANT=CHECKPOINT"):
+        bench.run(parser.parse_args(["--weights", "bl_ga"]))

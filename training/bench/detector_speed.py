@@ -2,9 +2,16 @@
 
 Every variant of :func:`training.detector.model.build_detector` and the baseline (torchvision's
 ``FasterRCNN`` as shipped, on the same GroupNorm ResNet-FPN, ``min_size = max_size = tile``)
-is timed in one run on the same random tiles, warm-up first, then the timed repeats taken
-round-robin over the models so a slow spell of the machine hits them all alike. The paper's
-full model (``bl_ga``) should cost at most :data:`FULL_MODEL_BUDGET` times the baseline.
+is timed in one run on the same tiles, warm-up first, then the timed repeats taken round-robin
+over the models so a slow spell of the machine hits them all alike. The paper's full model
+(``bl_ga``) should cost at most :data:`FULL_MODEL_BUDGET` times the baseline.
+
+By default the weights are random and the tiles noise. That is fair to every model but the
+guided-anchoring ones, whose cost depends on how many feature-map cells their location branch
+lets through: an untrained branch lets through an arbitrary share. ``--weights VARIANT=CKPT``
+times a variant with trained weights instead, and ``--tiles-from PHOTOS`` times real tiles cut
+from a folder of photos on the detector's own grid. The stock model keeps random weights: its
+work does not depend on them (a fixed number of proposals per tile goes to its second stage).
 
 ``--memory`` also runs a whole 7952x5304 photo and a 1024x1024 one through
 :func:`training.inference.detect_photos`, each in a fresh process (the peak RSS is a high-water
@@ -20,6 +27,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from roadsign_addon.core.errors import InputError
 
 VARIANT_ORDER = ("faster", "ga", "bl", "bl_ga")
 BASELINE = "stock"
@@ -64,6 +73,52 @@ def random_tiles(batch: int, tile: int, seed: int, device) -> list:
     return [torch.rand(3, tile, tile, generator=g).to(device) for _ in range(batch)]
 
 
+def photo_tiles(folder, count: int, tile: int, device) -> list:
+    """``count`` tiles ``Tensor[3, tile, tile]`` in [0, 1] cut from the photos in ``folder`` on the
+    detector's grid (no overlap), taken evenly over all the grid's tiles in photo-name order:
+    what detection feeds the network, empty sky and roofs as often as signs."""
+    import torch
+
+    from roadsign_addon.core.localize import load_photo
+
+    from ..inference import photo_files, tile_grid
+
+    cells = []
+    for path in photo_files(folder):
+        height, width = load_photo(path).shape[:2]
+        if width >= tile and height >= tile:
+            cells += [(path, x0, y0) for x0, y0, _, _ in tile_grid(width, height, tile, 0)]
+    if not cells:
+        raise InputError(folder, None, f"no photo of at least {tile}x{tile} px to cut tiles from")
+    picked = sorted({int(i) for i in np.linspace(0, len(cells) - 1, min(count, len(cells))).round()})
+    tiles, cached = [], {}
+    for i in picked:
+        path, x0, y0 = cells[i]
+        if path not in cached:
+            cached = {path: load_photo(path)}
+        crop = np.ascontiguousarray(cached[path][y0:y0 + tile, x0:x0 + tile])
+        tiles.append(torch.from_numpy(crop).permute(2, 0, 1).float().div_(255.0).to(device))
+    return tiles
+
+
+def trained_variants(weights: dict, depth: int, device) -> dict:
+    """``{variant: model}`` from ``{variant: checkpoint path}``; each checkpoint must hold that
+    variant at ``depth`` (the table compares like with like)."""
+    from ..checkpoint import load_detector
+
+    models = {}
+    for variant, path in weights.items():
+        if variant not in VARIANT_ORDER:
+            raise InputError(None, "--weights", f"unknown variant {variant!r}; known: {', '.join(VARIANT_ORDER)}")
+        det = load_detector(path, device)
+        got = (det.kwargs.get("variant"), det.kwargs.get("depth"))
+        if got != (variant, depth):
+            raise InputError(path, "config.kwargs", f"holds {got[0]} ResNet-{got[1]}, not {variant} ResNet-{depth} "
+                                                    f"as --weights {variant}=... and --depth say")
+        models[variant] = det.model
+    return models
+
+
 def random_targets(batch: int, tile: int, seed: int, device) -> list:
     """Training targets for :func:`random_tiles`: sign-sized boxes (16-64 px) with random classes."""
     import torch
@@ -89,12 +144,13 @@ def _synchronised(device: str):
     return lambda: None
 
 
-def _inference_step(model, tiles):
+def _inference_step(model, batches):
     import torch
 
     model.eval()
     with torch.inference_mode():
-        model(tiles)
+        for tiles in batches:
+            model(tiles)
 
 
 def _training_step(model, tiles, targets, optimiser):
@@ -122,16 +178,22 @@ def time_round_robin(steps: dict, warmup: int, repeats: int, sync) -> dict:
     return times
 
 
-def _summary(seconds: list, batch: int) -> dict:
-    med = float(np.median(seconds))
+def _summary(seconds: list, batch: int, batches: int = 1) -> dict:
+    """Timings of ``batches`` batches of ``batch`` tiles per call, reported per batch and per tile."""
+    med = float(np.median(seconds)) / batches
     return {"s_per_batch_median": med, "s_per_tile": med / batch, "tiles_per_s": batch / med,
-            "s_per_batch_all": [float(s) for s in seconds]}
+            "s_per_batch_all": [float(s) / batches for s in seconds]}
 
 
 def run_benchmark(depth: int = 18, tile: int = 512, batch: int = 1, warmup: int = 2, repeats: int = 5,
                   device: str = "cpu", threads: int | None = None, train: bool = False, seed: int = 0,
-                  memory: bool = False, memory_photos=(BIG_PHOTO, SMALL_PHOTO)) -> dict:
+                  memory: bool = False, memory_photos=(BIG_PHOTO, SMALL_PHOTO), weights: dict | None = None,
+                  tiles_from=None, tiles: int = 8) -> dict:
     """Time the baseline and every variant on the same tiles; optionally training steps and the memory check.
+
+    ``weights`` ``{variant: checkpoint}`` replaces those variants' random weights; ``tiles_from``
+    (a photo folder) replaces the noise tiles with ``tiles`` tiles of its photos, timed in
+    batches of ``batch`` (training steps, if asked for, still use the first batch).
 
     Returns ``{"setup", "models": {name: {"description", "inference": {...}, ("training": {...})}},
     "full_model", "full_model_budget", "full_model_ratio", "full_model_within_budget", ("memory")}``;
@@ -148,26 +210,34 @@ def run_benchmark(depth: int = 18, tile: int = 512, batch: int = 1, warmup: int 
     device = resolve_device(device)
     if threads is not None:
         torch.set_num_threads(threads)
+    weights = dict(weights or {})
     models = {name: m.to(device) for name, m in build_models(depth, tile, seed).items()}
-    tiles = random_tiles(batch, tile, seed, device)
+    models.update(trained_variants(weights, depth, device))
+    cut = (photo_tiles(tiles_from, tiles, tile, device) if tiles_from is not None
+           else random_tiles(batch, tile, seed, device))
+    batches = [cut[i:i + batch] for i in range(0, len(cut), batch)]
     sync = _synchronised(device)
     result = {"setup": {"depth": depth, "tile": tile, "batch": batch, "warmup": warmup, "repeats": repeats,
                         "device": device, "threads": torch.get_num_threads(), "seed": seed,
-                        "torch": torch.__version__},
+                        "torch": torch.__version__, "tiles": len(cut), "batches": len(batches),
+                        "tiles_from": None if tiles_from is None else str(tiles_from),
+                        "weights": {name: str(weights.get(name, "random")) for name in models}},
               "models": {name: {"description": ("torchvision FasterRCNN, stock heads "
                                                 f"(ResNet-{depth}-FPN, GroupNorm)" if name == BASELINE
                                                 else describe(name, depth))} for name in models}}
-    blocks = {"inference": {name: (lambda m=m: _inference_step(m, tiles)) for name, m in models.items()}}
+    blocks = {"inference": {name: (lambda m=m: _inference_step(m, batches)) for name, m in models.items()}}
     if train:
-        targets = random_targets(batch, tile, seed, device)
+        first = batches[0]
+        targets = random_targets(len(first), tile, seed, device)
         optimisers = {name: torch.optim.SGD(m.parameters(), lr=1e-4, momentum=0.9) for name, m in models.items()}
-        blocks["training"] = {name: (lambda m=m, o=optimisers[name]: _training_step(m, tiles, targets, o))
+        blocks["training"] = {name: (lambda m=m, o=optimisers[name]: _training_step(m, first, targets, o))
                               for name, m in models.items()}
     for block, steps in blocks.items():
         times = time_round_robin(steps, warmup, repeats, sync)
+        per_call = len(batches) if block == "inference" else 1
         base = float(np.median(times[BASELINE]))
         for name, seconds in times.items():
-            s = _summary(seconds, batch)
+            s = _summary(seconds, len(batches[0]), per_call)
             s["ratio_to_stock"] = s["s_per_batch_median"] / base
             result["models"][name][block] = s
     for m in models.values():
@@ -331,6 +401,12 @@ def format_table(r: dict) -> str:
               f"the {r['full_model_budget']:g}x budget.",
               f"Eval mode, {s['tile']} px tiles, batch {s['batch']}, median of {s['repeats']} after "
               f"{s['warmup']} warm-up, {s['device']} with {s['threads']} threads, torch {s['torch']}."]
+    source = (f"{s['tiles']} tiles of the photos in {s['tiles_from']}" if s.get("tiles_from")
+              else "random-noise tiles")
+    trained = sorted(n for n, w in s.get("weights", {}).items() if w != "random")
+    lines.append(f"Tiles: {source}. Weights: " + (f"trained for {', '.join(trained)} "
+                                                   f"({'; '.join(s['weights'][n] for n in trained)}), random for the rest."
+                                                   if trained else "random for every model."))
     if "memory" in r:
         mem = r["memory"]
         lines += ["", f"Peak memory of tiled detection ({mem['model']}, {mem['tile']} px tiles, batch {mem['batch']}):",
@@ -360,15 +436,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--memory", action="store_true",
                         help=f"also measure peak memory of detection on a {BIG_PHOTO[0]}x{BIG_PHOTO[1]} "
                              f"photo against a {SMALL_PHOTO[0]}x{SMALL_PHOTO[1]} one (minutes)")
+    parser.add_argument("--weights", action="append", default=[], metavar="VARIANT=CKPT",
+                        help="time VARIANT with the trained weights of CKPT instead of random ones "
+                             "(repeatable; e.g. bl_ga=runs/ablation/bl_ga/final.pt)")
+    parser.add_argument("--tiles-from", default=None, metavar="PHOTOS",
+                        help="cut the timed tiles from the photos in this folder instead of noise")
+    parser.add_argument("--tiles", type=int, default=8, help="how many tiles to cut with --tiles-from (default 8)")
     parser.add_argument("--out", default="bench-detector.json", metavar="JSON",
                         help="where to write the numbers (default bench-detector.json)")
 
 
 def run(args: argparse.Namespace) -> int:
     """``roadsign bench detector``: print the table, write the JSON."""
+    weights = {}
+    for item in args.weights:
+        variant, eq, path = item.partition("=")
+        if not eq or not variant or not path:
+            raise InputError(None, "--weights", f"expected VARIANT=CHECKPOINT, got {item!r}")
+        weights[variant] = path
     result = run_benchmark(depth=args.depth, tile=args.tile, batch=args.batch, warmup=args.warmup,
                            repeats=args.repeats, device=args.device, threads=args.threads, train=args.train,
-                           seed=args.seed, memory=args.memory)
+                           seed=args.seed, memory=args.memory, weights=weights, tiles_from=args.tiles_from,
+                           tiles=args.tiles)
     print(format_table(result))
     out = args.out or "bench-detector.json"
     Path(out).write_text(json.dumps(result, indent=1), encoding="utf-8")
