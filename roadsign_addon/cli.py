@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", required=True, metavar="DIR", help="the photos folder")
     p.add_argument("--detections", required=True, metavar="DET.json")
     p.add_argument("--out", required=True, metavar="INV.json")
-    p.add_argument("--mesh", metavar="TILES", help="city mesh tiles folder (Data/Tile_*/*.obj + metadata.xml)")
+    p.add_argument("--mesh", metavar="TILES", help="city mesh: an OBJ tile folder (Data/Tile_*/*.obj + "
+                                                   "metadata.xml) or a 3D Tiles tileset (tileset.json or its folder)")
     p.add_argument("--ground-z", type=float, metavar="Z", help="flat ground height in CRS units, if no mesh")
     p.add_argument("--paper", action="store_true",
                    help="the paper's plain method (ratio test only, box centre of the points, z = ax + by + c)")

@@ -26,3 +26,26 @@ def test_doubtful_signs_stay_in_the_inventory_but_are_not_placed_unless_asked():
     assert [s.id for s in job.to_place().signs] == ["sign-0001", "sign-0002"]
     assert len(job.inventory.signs) == 4
     assert [s.id for s in job_with(signs, place_doubtful=True).to_place().signs] == [s.id for s in signs]
+
+
+def test_the_ground_comes_from_a_3d_tiles_tileset_and_compressed_tiles_only_cost_the_ground(tmp_path):
+    import json
+    import types
+
+    from tests.tileset_files import BOX, glb_bytes, write_tileset
+
+    flat = np.array([[0.0, 3.0, 0.0], [10.0, 3.0, 0.0], [0.0, 3.0, -10.0]])   # y-up: 3 m above z = 0
+    folder = tmp_path / "tiles"
+    write_tileset(folder, {"boundingVolume": {"box": BOX}, "geometricError": 0, "refine": "ADD",
+                           "content": {"uri": "ground.glb"}}, {"ground.glb": glb_bytes(flat)})
+    job = EmbedJob(None, None, "python", "weights.pt", folder, EmbedSettings())
+    job.poses = types.SimpleNamespace(georef=Georeference(None, [0.0, 0.0, 0.0]))
+    ground = job._ground()
+    assert job.notes == []
+    np.testing.assert_allclose(ground.height_at([[2.0, 2.0]]), [3.0])
+
+    draco = {"asset": {"version": "2.0"}, "extensionsRequired": ["KHR_draco_mesh_compression"]}
+    (folder / "ground.glb").write_text(json.dumps(draco))              # a .gltf JSON body is content too
+    assert job._ground() is None
+    assert len(job.notes) == 1 and "KHR_draco_mesh_compression" in job.notes[0]
+    assert "standard mounting height" in job.notes[0]

@@ -48,14 +48,12 @@ def import_city_mesh(path: str | os.PathLike, scene: bpy.types.Scene,
                      progress: Progress | None = None) -> list[bpy.types.Object]:
     """Import what ``path`` is: a tileset JSON, a folder holding ``tileset.json`` (and no OBJ
     tiles), or a ContextCapture OBJ production (its folder or its ``metadata.xml``)."""
-    path = Path(path)
-    if path.is_file():
-        if path.name.lower() == "metadata.xml":
-            return import_obj_tiles(path.parent, scene, progress)
-        return import_3d_tiles(path, scene, progress)
-    if (path / "tileset.json").is_file() and not any(path.glob("Data/**/*.obj")):
-        return import_3d_tiles(path / "tileset.json", scene, progress)
-    return import_obj_tiles(path, scene, progress)
+    from ..core.tileset import city_mesh_source
+
+    kind, source = city_mesh_source(path)
+    if kind == "tileset":
+        return import_3d_tiles(source, scene, progress)
+    return import_obj_tiles(source, scene, progress)
 
 
 def import_obj_tiles(folder: str | os.PathLike, scene: bpy.types.Scene,

@@ -240,15 +240,15 @@ class EmbedJob:
         return future.result()
 
     def _ground(self):
+        from .gltf_mesh import UnsupportedGltf
         from .ground import read_mesh_ground
 
-        folder = self.tiles_dir
-        if (folder / "tileset.json").is_file() and not (folder / "metadata.xml").is_file():
-            # 3D Tiles content is glTF, which only Blender's importer reads here.
-            self.notes.append(f"{folder}: the ground is not read from 3D Tiles; poles stand at the "
-                              "standard mounting height")
+        try:
+            return read_mesh_ground(self.tiles_dir, self.poses.georef)
+        except UnsupportedGltf as e:
+            # Blender still imports such tiles for show; only the ground is done without.
+            self.notes.append(f"{e}; poles stand at the standard mounting height")
             return None
-        return read_mesh_ground(folder, self.poses.georef)
 
     def _add_detections(self, camera, event) -> None:
         from .association import Detection

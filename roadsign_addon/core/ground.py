@@ -2,12 +2,14 @@
 
 Used to bound where a sign can be (a plate hangs between ~0.3 m and ~8 m above the ground) and
 to stand the pole on the ground. The mesh is read from ContextCapture-style OBJ tile folders
-(``Data/Tile_*/*.obj`` beside a ``metadata.xml`` whose ``SRSOrigin`` the vertices are relative to).
+(``Data/Tile_*/*.obj`` beside a ``metadata.xml`` whose ``SRSOrigin`` the vertices are relative to)
+or from a 3D Tiles tileset (its finest level of detail, placed as ``core/tileset.py`` says).
 """
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -117,22 +119,72 @@ def read_obj_triangles(path: str | os.PathLike) -> np.ndarray:
     return V[np.array(faces, int).reshape(-1, 3)] if faces else np.zeros((0, 3, 3))
 
 
-def read_mesh_ground(folder: str | os.PathLike, georef: Georeference) -> MeshGround:
-    """The ground of the OBJ tiles under ``folder``, in ``georef``'s local frame.
+def read_mesh_ground(path: str | os.PathLike, georef: Georeference) -> MeshGround:
+    """The ground of the city mesh at ``path`` (see :func:`city_mesh_triangles`)."""
+    from .tileset import city_mesh_source
+
+    T = city_mesh_triangles(path, georef)
+    try:
+        return MeshGround(T)
+    except ValueError:
+        raise InputError(city_mesh_source(path)[1], None, "the city mesh has only vertical faces: no ground "
+                         "under the signs") from None
+
+
+def city_mesh_triangles(path: str | os.PathLike, georef: Georeference) -> np.ndarray:
+    """The triangles ``[T, 3, 3]`` of the city mesh at ``path`` (an OBJ production or a 3D Tiles
+    tileset, as :func:`core.tileset.city_mesh_source` tells them apart) in ``georef``'s local frame.
 
     Tiles and cameras must share the CRS where both name one; where either has none (a COLMAP
-    model, say) the user's word that they share a frame is taken.
+    model, say) the user's word that they share a frame is taken. A tileset whose meshes are
+    compressed raises :class:`core.gltf_mesh.UnsupportedGltf`.
     """
-    from .georef import same_crs
+    from .tileset import city_mesh_source
+
+    kind, source = city_mesh_source(path)
+    if kind == "tileset":
+        element, tiles_georef, T = _tileset_triangles(source, georef)
+    else:
+        element, tiles_georef, T = _obj_triangles(source)
+    _check_same_crs(element, tiles_georef, georef)
+    if len(T) == 0:
+        raise InputError(element[0], element[1], "the city mesh holds no faces")
+    return georef.to_local(tiles_georef.to_crs(T.reshape(-1, 3))).reshape(-1, 3, 3)
+
+
+def _obj_triangles(folder: Path):
+    """``((metadata.xml, "SRS"), its georeference, triangles [T, 3, 3] relative to SRSOrigin)``."""
     from .poses.cc_metadata import read_metadata
     from .tileset import obj_tiles
 
     metadata, objs = obj_tiles(folder)
-    tiles_georef = read_metadata(metadata)
+    return (metadata, "SRS"), read_metadata(metadata), np.concatenate([read_obj_triangles(p) for p in objs])
+
+
+def _tileset_triangles(tileset_path: Path, georef: Georeference):
+    """``((tileset.json, "root"), the tiles' georeference, triangles [T, 3, 3] in its local frame)``:
+    each content's glTF triangles through y-up to z-up, its placement and the tileset frame."""
+    from .gltf_mesh import read_gltf_triangles
+    from .poses.cc_metadata import read_metadata
+    from .tileset import Y_UP_TO_Z_UP, content_kind, read_b3dm, read_tileset, tileset_frame
+
+    tileset = read_tileset(tileset_path)
+    metadata_path = tileset.path.parent / "metadata.xml"
+    metadata = read_metadata(metadata_path) if metadata_path.is_file() else None
+    F, tiles_georef = tileset_frame(tileset, georef.crs, metadata)
+    parts = []
+    for content in tileset.contents:
+        glb = read_b3dm(content.path).glb if content_kind(content) == "b3dm" else None
+        V = read_gltf_triangles(content.path, glb).reshape(-1, 3)
+        # composed in float64 first: an Earth-centred placement and F's inverse cancel here
+        M = F @ content.placement @ Y_UP_TO_Z_UP
+        parts.append((V @ M[:3, :3].T + M[:3, 3]).reshape(-1, 3, 3))
+    return (tileset.path, "root"), tiles_georef, np.concatenate(parts)
+
+
+def _check_same_crs(element, tiles_georef: Georeference, georef: Georeference) -> None:
+    from .georef import same_crs
+
     if georef.crs and tiles_georef.crs and not same_crs(georef.crs, tiles_georef.crs):
-        raise InputError(metadata, "SRS", f"mesh CRS {tiles_georef.crs[:60]!r} differs from the cameras' "
+        raise InputError(element[0], element[1], f"mesh CRS {tiles_georef.crs[:60]!r} differs from the cameras' "
                          f"{georef.crs[:60]!r}; reproject one of them first")
-    T = np.concatenate([read_obj_triangles(p) for p in objs])
-    if len(T) == 0:
-        raise InputError(folder, "Data", "the OBJ tiles hold no faces")
-    return MeshGround(georef.to_local(tiles_georef.to_crs(T.reshape(-1, 3))).reshape(-1, 3, 3))

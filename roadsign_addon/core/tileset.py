@@ -61,6 +61,8 @@ UNSUPPORTED_MAGIC = {b"i3dm": "instanced 3D model (i3dm)", b"pnts": "point cloud
 # Pre-1.0 b3dm headers are 20 or 24 bytes; where the 1.0 header has a batch-table length, they
 # have the GLB's first bytes, a number at least this large (CesiumJS tells them apart the same way).
 LEGACY_B3DM_LENGTH = 570425344
+# Step 2 of the chain in the module docstring: glTF's y-up to 3D Tiles' z-up, (x, y, z) -> (x, -z, y).
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 # Earth-centred coordinates: the tileset's centre lies this close to the ellipsoid's surface.
 ECEF_HEIGHT_RANGE_M = (-20_000.0, 200_000.0)
 
@@ -376,6 +378,20 @@ def _rtc_center(value, binary: bytes, path: str) -> np.ndarray | None:
 
 
 # -- ContextCapture OBJ productions ------------------------------------------------------------
+
+def city_mesh_source(path: str | os.PathLike) -> tuple[str, Path]:
+    """What a city-mesh path is: ``("tileset", tileset.json)`` for a tileset JSON or a folder
+    holding ``tileset.json`` and no OBJ tiles, else ``("obj", production folder)`` for a
+    ContextCapture OBJ production (its folder or its ``metadata.xml``)."""
+    path = Path(path)
+    if path.is_file():
+        if path.name.lower() == "metadata.xml":
+            return "obj", path.parent
+        return "tileset", path
+    if (path / "tileset.json").is_file() and not any(path.glob("Data/**/*.obj")):
+        return "tileset", path / "tileset.json"
+    return "obj", path
+
 
 def obj_tiles(folder: str | os.PathLike) -> tuple[Path, list[Path]]:
     """``(metadata.xml, OBJ tile files)`` of a ContextCapture OBJ production folder.
