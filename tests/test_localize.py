@@ -152,3 +152,34 @@ def test_robust_levenberg_marquardt_matches_scipy_on_a_plate_fit():
     np.testing.assert_allclose(x, ref.x, atol=1e-4)
     assert abs(cost - ref.cost) < 1e-5 * ref.cost and abs(soft_l1_cost(residual(x)) - cost) < 1e-12
     assert np.abs(x - x_true).max() < 0.25
+
+
+def test_pinhole_rectification_by_homography_equals_projecting_every_sample():
+    from roadsign_addon.core.localize import _remapped_crops, _ViewData, _warped_crops
+    from roadsign_addon.core.outline_fit import CameraStack
+
+    cams = flight()[:4]
+    centre = np.array([2.0, 3.0, 2.2])
+    behind = cams[0].C + 5.0 * (cams[0].C - centre) / np.linalg.norm(cams[0].C - centre)  # the plate behind camera 0
+    rng = np.random.default_rng(0)
+    views = []
+    for cam in cams:
+        u, v = cam.project(centre[None])[0]
+        origin = (int(u) - 60, int(v) - 60)
+        crop = rng.integers(0, 256, (120, 120, 3), dtype=np.uint8)
+        views.append(_ViewData(None, 0.5, np.ascontiguousarray(crop), origin))
+    yaws = np.radians([-100.0, -80.0, -60.0])
+    rights = np.stack([-np.sin(yaws), np.cos(yaws), np.zeros(3)], axis=1)
+    stack = CameraStack(cams)
+    assert stack.pinhole
+    warped = _warped_crops(stack, centre, rights, 0.9, views, 32)
+    remapped = _remapped_crops(stack, centre, rights, 0.9, views, 32)
+    assert warped.shape == remapped.shape == (4, 3, 32, 32, 3)
+    # both interpolate bilinearly at 1/32 px: noise crops differ by rounding only
+    assert np.abs(warped - remapped).mean() < 0.5 and np.percentile(np.abs(warped - remapped), 99) <= 4
+    assert np.corrcoef(warped.ravel(), remapped.ravel())[0, 1] > 0.999
+    # views that have the plate behind them are left out by both
+    in_front = sum(bool(((behind - c.C) @ c.R[2]) > 1.0) for c in cams)
+    assert in_front < 4
+    assert len(_warped_crops(stack, behind, rights, 0.9, views, 32)) == in_front
+    assert len(_remapped_crops(stack, behind, rights, 0.9, views, 32)) == in_front

@@ -340,29 +340,67 @@ def _rectified_crops(sign_class, size, centre, normals: np.ndarray, views: list[
 
     One per view and per hypothesised facing direction ``normals [Y, 3]`` of a plate at
     ``centre``; exact through the camera model (perspective and distortion undone). Views
-    that see the plate behind them are left out.
+    that see the plate behind them are left out. Pinhole cameras map the plate's plane to the
+    photo by a homography, which OpenCV warps with directly; other cameras project every
+    sample through their distortion.
     """
-    import cv2
-
     side = catalogue.texture_side_m(sign_class, size)
-    t = (np.arange(n) + 0.5) / n * side - side / 2
-    gx, gz = np.meshgrid(t, -t)
     normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     rights = np.stack([-normals[:, 1], normals[:, 0], np.zeros(len(normals))], axis=1)   # up x normal
     rights /= np.linalg.norm(rights, axis=1, keepdims=True)
+    stack = CameraStack(cams)
+    if stack.pinhole:
+        return _warped_crops(stack, np.asarray(centre, np.float64), rights, side, views, n)
+    return _remapped_crops(stack, np.asarray(centre, np.float64), rights, side, views, n)
+
+
+def _texture_grid(side: float, n: int) -> np.ndarray:
+    """``A [3, 3]``: texture pixel (column, row, 1), pixel centres at integers, to plate
+    coordinates (right, up, 1) in metres, the square ``side`` wide centred on the plate."""
+    step = side / n
+    return np.array([[step, 0.0, step / 2 - side / 2], [0.0, -step, side / 2 - step / 2], [0.0, 0.0, 1.0]])
+
+
+def _warped_crops(stack: CameraStack, centre, rights, side: float, views, n: int) -> np.ndarray:
+    import cv2
+
+    A = _texture_grid(side, n)
+    up = np.array([0.0, 0.0, 1.0])
+    corners = np.array([[0, 0, 1], [n - 1, 0, 1], [0, n - 1, 1], [n - 1, n - 1, 1]], dtype=np.float64).T
+    out = []
+    for view, K, R, C in zip(views, stack.K, stack.R, stack.C):
+        # camera coordinates of plate point (a, b): R (centre - C) + a R right + b R up
+        plane = np.stack([rights @ R.T, np.broadcast_to(R @ up, rights.shape),
+                          np.broadcast_to(R @ (centre - C), rights.shape)], axis=2) @ A   # [Y, 3, 3]
+        if not np.all((plane @ corners)[:, 2] > 0):   # z is linear over the square: corners suffice
+            continue
+        shift = np.array([[1.0, 0.0, -view.crop_origin[0]], [0.0, 1.0, -view.crop_origin[1]], [0.0, 0.0, 1.0]])
+        H = shift @ K @ plane                                                              # [Y, 3, 3]
+        img = [cv2.warpPerspective(view.crop, h, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_REPLICATE) for h in H]
+        out.append(np.stack(img).astype(np.float64))
+    return np.stack(out) if out else np.zeros((0, len(rights), n, n, 3))
+
+
+def _remapped_crops(stack: CameraStack, centre, rights, side: float, views, n: int) -> np.ndarray:
+    import cv2
+
+    A = _texture_grid(side, n)
+    cols, rows = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+    gx, gz = A[0, 0] * cols + A[0, 2], A[1, 1] * rows + A[1, 2]
     world = (centre + gx.reshape(1, -1, 1) * rights[:, None, :]
              + gz.reshape(1, -1, 1) * np.array([0.0, 0.0, 1.0]))                      # [Y, n*n, 3]
     out = []
-    projected = CameraStack(cams).project(world.reshape(-1, 3))                       # [V, Y*n*n, 2]
+    projected = stack.project(world.reshape(-1, 3))                                   # [V, Y*n*n, 2]
     for view, uv in zip(views, projected):
         uv = uv - np.asarray(view.crop_origin, float)
         if not np.all(np.isfinite(uv)):
             continue
         # All hypotheses in one remap: their maps stacked one above the other.
-        maps = uv.reshape(len(normals) * n, n, 2).astype(np.float32)
+        maps = uv.reshape(len(rights) * n, n, 2).astype(np.float32)
         img = cv2.remap(view.crop, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        out.append(img.reshape(len(normals), n, n, 3).astype(np.float64))
-    return np.stack(out) if out else np.zeros((0, len(normals), n, n, 3))
+        out.append(img.reshape(len(rights), n, n, 3).astype(np.float64))
+    return np.stack(out) if out else np.zeros((0, len(rights), n, n, 3))
 
 
 def _artwork(sign_class: str, size: float, n: int) -> tuple[list[str], np.ndarray, np.ndarray]:
