@@ -118,8 +118,7 @@ class PlateResiduals:
 
     def rms_px(self, p: np.ndarray) -> float:
         """RMS (px) of the measured box edges' residuals; NaN when no edge is measured."""
-        r = self.box_residual(p)[self.measured] * self.box_sigma_px
-        return float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan")
+        return edge_rms_px(self.box_residual(p) * self.box_sigma_px, self.measured)
 
     def yaw_of(self, p: np.ndarray) -> float:
         return p[4] if self.fit_yaw else self.yaw0
@@ -311,10 +310,18 @@ def plate_box_rms_px(sign_class: str, cams: list[Camera], boxes: np.ndarray, cen
     yaw = float(np.arctan2(normal[1], normal[0]))
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     model = PlateResiduals(sign_class, CameraStack(cams), boxes, False, yaw, box_sigma_px=1.0)
-    r2 = model.box_residual(np.array([*np.asarray(centre, dtype=np.float64), size_m])).reshape(-1, 4) ** 2
-    measured = model.measured.reshape(-1, 4)
-    per_view, edges = r2.sum(axis=1), measured.sum(axis=1)
+    r = model.box_residual(np.array([*np.asarray(centre, dtype=np.float64), size_m]))
+    return edge_rms_px(r, model.measured, leave_out_worst=True)
+
+
+def edge_rms_px(residual_px: np.ndarray, measured: np.ndarray, leave_out_worst: bool = False) -> float:
+    """RMS of box-edge residuals ``[V * 4]`` (px) over the ``measured`` edges; with
+    ``leave_out_worst`` and four views or more, the view with the largest mean square is left
+    out. NaN when no edge is measured."""
+    r2 = np.asarray(residual_px, dtype=np.float64).reshape(-1, 4) ** 2
+    measured = np.asarray(measured, dtype=bool).reshape(-1, 4)
+    per_view, edges = np.where(measured, r2, 0.0).sum(axis=1), measured.sum(axis=1)
     keep = edges > 0
-    if keep.sum() >= 4:
+    if leave_out_worst and keep.sum() >= 4:
         keep[np.argmax(np.where(keep, per_view / np.maximum(edges, 1), -1.0))] = False
     return float(np.sqrt(per_view[keep].sum() / edges[keep].sum())) if keep.any() else float("nan")

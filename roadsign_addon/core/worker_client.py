@@ -63,7 +63,7 @@ def _in_checkout(relative: str) -> str:
     from .. import checkout_root
 
     root = checkout_root()
-    return str(root / relative) if root is not None and (root / relative).exists() else ""
+    return str(root / relative) if root is not None and (root / relative).is_file() else ""
 
 
 def default_detector_python() -> str:
