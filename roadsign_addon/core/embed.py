@@ -212,7 +212,8 @@ class EmbedJob:
         doubtful = sum(s.doubtful for s in self.inventory.signs)
         if doubtful and not self.settings.place_doubtful:
             self.notes.append(f"{doubtful} doubtful sign(s) not placed (kept in the inventory, flagged "
-                              f"{' or '.join(DOUBTFUL_FLAGS)}); turn on 'Place doubtful signs' to place them")
+                              f"{' or '.join(DOUBTFUL_FLAGS)}); to place them, turn on Place Doubtful Signs "
+                              "(headless: --place-doubtful)")
 
     def to_place(self):
         """The inventory Detect & Embed places: without the doubtful signs unless the settings
