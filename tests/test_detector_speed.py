@@ -168,12 +168,17 @@ def test_trained_weights_and_real_tiles_are_timed_per_tile_over_every_batch(tmp_
     save_detector(ckpt, ga, "training.detector.model:build_detector", {"variant": "ga", "depth": 18, "tile": 64},
                   classes=("warning", "prohibitory", "mandatory"))
     folder = _photos(tmp_path / "photos", [(128, 128)])
-    r = bench.run_benchmark(depth=18, tile=64, batch=2, warmup=0, repeats=1, seed=3,
+    # 4 tiles in batches of 3: a full batch and a short one per call
+    r = bench.run_benchmark(depth=18, tile=64, batch=3, warmup=0, repeats=1, seed=3,
                             weights={"ga": str(ckpt)}, tiles_from=folder, tiles=4)
     assert r["setup"]["tiles"] == 4 and r["setup"]["batches"] == 2
     assert r["setup"]["weights"]["ga"] == str(ckpt) and r["setup"]["weights"]["bl_ga"] == "random"
-    inf = r["models"]["ga"]["inference"]
-    assert inf["s_per_tile"] == pytest.approx(inf["s_per_batch_median"] / 2)
+    stock = r["models"]["stock"]["inference"]
+    assert stock["ratio_to_stock"] == 1.0
+    for name, m in r["models"].items():
+        call = m["inference"]["s_per_batch_all"][0] * 2                 # both batches of the one call
+        assert m["inference"]["s_per_tile"] == pytest.approx(call / 4)
+        assert m["inference"]["ratio_to_stock"] == pytest.approx(call / (stock["s_per_batch_all"][0] * 2))
     table = bench.format_table(r)
     assert "4 tiles of the photos in" in table and f"trained for ga ({ckpt})" in table
 

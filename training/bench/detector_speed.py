@@ -178,10 +178,10 @@ def time_round_robin(steps: dict, warmup: int, repeats: int, sync) -> dict:
     return times
 
 
-def _summary(seconds: list, batch: int, batches: int = 1) -> dict:
-    """Timings of ``batches`` batches of ``batch`` tiles per call, reported per batch and per tile."""
-    med = float(np.median(seconds)) / batches
-    return {"s_per_batch_median": med, "s_per_tile": med / batch, "tiles_per_s": batch / med,
+def _summary(seconds: list, tiles: int, batches: int = 1) -> dict:
+    """Timings of calls that each ran ``tiles`` tiles in ``batches`` batches, per batch and per tile."""
+    med = float(np.median(seconds))
+    return {"s_per_batch_median": med / batches, "s_per_tile": med / tiles, "tiles_per_s": tiles / med,
             "s_per_batch_all": [float(s) / batches for s in seconds]}
 
 
@@ -205,8 +205,8 @@ def run_benchmark(depth: int = 18, tile: int = 512, batch: int = 1, warmup: int 
     from ..detector.model import describe
     from ..inference import resolve_device
 
-    if repeats < 1 or warmup < 0 or batch < 1 or tile < 32:
-        raise ValueError("expected repeats >= 1, warmup >= 0, batch >= 1 and tile >= 32")
+    if repeats < 1 or warmup < 0 or batch < 1 or tile < 32 or tiles < 1:
+        raise ValueError("expected repeats >= 1, warmup >= 0, batch >= 1, tile >= 32 and tiles >= 1")
     device = resolve_device(device)
     if threads is not None:
         torch.set_num_threads(threads)
@@ -234,11 +234,11 @@ def run_benchmark(depth: int = 18, tile: int = 512, batch: int = 1, warmup: int 
                               for name, m in models.items()}
     for block, steps in blocks.items():
         times = time_round_robin(steps, warmup, repeats, sync)
-        per_call = len(batches) if block == "inference" else 1
+        tiles_per_call, batches_per_call = (len(cut), len(batches)) if block == "inference" else (len(batches[0]), 1)
         base = float(np.median(times[BASELINE]))
         for name, seconds in times.items():
-            s = _summary(seconds, len(batches[0]), per_call)
-            s["ratio_to_stock"] = s["s_per_batch_median"] / base
+            s = _summary(seconds, tiles_per_call, batches_per_call)
+            s["ratio_to_stock"] = float(np.median(seconds)) / base     # the same work per call for every model
             result["models"][name][block] = s
     for m in models.values():
         m.eval()
