@@ -205,3 +205,85 @@ def test_tileset_in_another_crs_than_the_cameras_is_refused(tmp_path):
     path = write_ecef_tileset(tmp_path / "ecef")
     with pytest.raises(InputError, match=r"tileset.json: root: mesh CRS 'ENU:48.0,11.0' differs"):
         read_mesh_ground(path.parent, Georeference("EPSG:32632", [500000.0, 5400000.0, 0.0]))
+
+
+def triangle_document(body: bytes, **accessor) -> dict:
+    return {"asset": {"version": "2.0"}, "nodes": [{"mesh": 0}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+            "bufferViews": [{"buffer": 0, "byteLength": len(body)}], "buffers": [{"byteLength": len(body)}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", **accessor}]}
+
+
+TRIANGLE = np.array([[1, 0, 0], [0, 2, 0], [0, 0, 3]], np.float32)
+
+
+def write_glb(tmp_path, document, body, name="t.glb"):
+    path = tmp_path / name
+    path.write_bytes(glb(document, body))
+    return path
+
+
+def test_a_rotation_about_a_slanted_axis_uses_every_term_of_the_quaternion(tmp_path):
+    # 120 degrees about (1, 1, 1): x -> y -> z -> x
+    doc = triangle_document(TRIANGLE.tobytes())
+    q = math.sin(math.radians(60)) / math.sqrt(3)
+    doc["nodes"][0]["rotation"] = [q, q, q, math.cos(math.radians(60))]
+    T = read_gltf_triangles(write_glb(tmp_path, doc, TRIANGLE.tobytes()))
+    np.testing.assert_allclose(T[0], TRIANGLE[:, [2, 0, 1]], atol=1e-9)
+
+
+def test_signed_normalised_values_clamp_at_minus_one(tmp_path):
+    q = np.array([[-32768, 0, 0], [32767, -16384, 0], [0, 0, 32767]], np.int16)
+    body = q.tobytes() + b"\0\0"
+    doc = triangle_document(body, componentType=5122, normalized=True)
+    T = read_gltf_triangles(write_glb(tmp_path, doc, body))
+    np.testing.assert_allclose(T[0], [[-1, 0, 0], [1, -16384 / 32767, 0], [0, 0, 1]], atol=1e-6)
+
+
+def test_a_compressed_primitive_with_its_fallback_data_is_read_and_without_it_is_unsupported(tmp_path):
+    body = TRIANGLE.tobytes()
+    doc = triangle_document(body)
+    doc["extensionsUsed"] = ["KHR_draco_mesh_compression"]
+    doc["meshes"][0]["primitives"][0]["extensions"] = {"KHR_draco_mesh_compression": {"bufferView": 0}}
+    np.testing.assert_array_equal(read_gltf_triangles(write_glb(tmp_path, doc, body))[0], TRIANGLE)
+    del doc["accessors"][0]["bufferView"]
+    with pytest.raises(UnsupportedGltf, match=r"meshes\[0\].primitives\[0\]: compressed primitive"):
+        read_gltf_triangles(write_glb(tmp_path, doc, body))
+
+
+@pytest.mark.parametrize("key, extension, readable", [
+    ("extensionsRequired", "EXT_mesh_gpu_instancing", False),
+    ("extensionsUsed", "CESIUM_RTC", False),
+    ("extensionsRequired", "KHR_materials_unlit", True),
+    ("extensionsRequired", "KHR_mesh_quantization", True),
+])
+def test_extensions_that_change_the_geometry_are_unsupported_the_others_harmless(tmp_path, key, extension, readable):
+    body = TRIANGLE.tobytes()
+    doc = triangle_document(body)
+    doc[key] = [extension]
+    path = write_glb(tmp_path, doc, body)
+    if readable:
+        assert read_gltf_triangles(path).shape == (1, 3, 3)
+    else:
+        with pytest.raises(UnsupportedGltf, match=f"{key}: {extension}"):
+            read_gltf_triangles(path)
+
+
+def test_a_missing_external_buffer_names_the_gltf_and_its_uri(tmp_path):
+    doc = triangle_document(TRIANGLE.tobytes())
+    doc["buffers"][0]["uri"] = "gone%20away.bin"
+    path = tmp_path / "model.gltf"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"model.gltf: buffers\[0\].uri: .*gone away.bin does not exist"):
+        read_gltf_triangles(path)
+
+
+def test_non_finite_positions_and_a_stride_shorter_than_an_element_are_refused(tmp_path):
+    bad = TRIANGLE.copy()
+    bad[1, 1] = np.nan
+    with pytest.raises(InputError, match=r"attributes.POSITION: non-finite"):
+        read_gltf_triangles(write_glb(tmp_path, triangle_document(bad.tobytes()), bad.tobytes()))
+    doc = triangle_document(TRIANGLE.tobytes())
+    doc["bufferViews"][0]["byteStride"] = 8
+    with pytest.raises(InputError, match=r"accessors\[0\]: .*stride 8.*12-byte element"):
+        read_gltf_triangles(write_glb(tmp_path, doc, TRIANGLE.tobytes()))

@@ -89,3 +89,13 @@ def test_box_rms_is_small_for_one_plate_large_for_boxes_of_two_and_spares_one_od
     odd[3] = other[3]
     assert plate_box_rms_px("mandatory", cams, odd, CENTRE, NORMAL, 0.4) < 1e-6
     assert plate_box_rms_px("mandatory", cams[:3], mixed[:3], CENTRE, NORMAL, 0.4) > 10.0
+
+
+def test_a_fisheye_camera_with_zero_coefficients_still_bends_rays():
+    K = np.array([[900.0, 0, 800], [0, 900.0, 600], [0, 0, 1]])
+    C = np.array([30.0, -5.0, 25.0])
+    cam = Camera("f.jpg", 1600, 1200, K, [0.0, 0.0, 0.0, 0.0], look_at(C, CENTRE), C, model="fisheye")
+    stack = CameraStack([cam])
+    assert not stack.pinhole
+    X = CENTRE + np.array([[0.0, 0.0, 0.0], [6.0, 4.0, 3.0]])
+    np.testing.assert_allclose(stack.project(X)[0], cam.project(X), atol=1e-9)

@@ -4,8 +4,10 @@ Only geometry is read: every mesh primitive drawn as triangles (modes 4, 5 and 6
 lines have no surface) at its node's world transform, through the default scene's node tree.
 Positions may be float or, as KHR_mesh_quantization allows, normalised or plain integers;
 indices are unsigned bytes, shorts or ints. Sparse accessors are applied. Meshes compressed
-with Draco or meshoptimizer are :class:`UnsupportedGltf`: decoding them needs a library we
-do not have outside Blender, and callers can do without the ground.
+with Draco or meshoptimizer (without the uncompressed fallback a writer may add), any
+required extension that is not about materials, textures or quantisation, and CESIUM_RTC
+are :class:`UnsupportedGltf`: following them needs more than this reader, and callers can do
+without the ground.
 
 Coordinates stay in glTF's own y-up frame; ``core/tileset.py`` says what brings them to z-up.
 """
@@ -30,6 +32,12 @@ COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 51
 WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
 COMPRESSION = ("KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_meshopt_compression")
+# Extensions that move or multiply geometry in ways this reader does not follow: refused when
+# used at all (CESIUM_RTC's centre would be lost silently) or, for the others, when required.
+GEOMETRY_EXTENSIONS = ("CESIUM_RTC",)
+# Required extensions that leave the triangles alone (materials, textures) or that the reader
+# decodes (quantised attributes).
+HARMLESS_PREFIXES = ("KHR_mesh_quantization", "KHR_materials_", "KHR_texture_", "EXT_texture_", "KHR_lights_")
 
 
 class UnsupportedGltf(InputError):
@@ -44,10 +52,13 @@ def read_gltf_triangles(path: str | os.PathLike, data: bytes | None = None) -> n
     """
     path = Path(path)
     document, binary = _document(path, read_bytes(path) if data is None else data)
-    required = [e for e in document.get("extensionsRequired", []) if e in COMPRESSION]
+    required = [e for e in document.get("extensionsRequired", []) if not e.startswith(HARMLESS_PREFIXES)]
     if required:
-        raise UnsupportedGltf(path, "extensionsRequired", f"{', '.join(required)} meshes cannot be "
-                              "decoded without Blender")
+        raise UnsupportedGltf(path, "extensionsRequired", f"{', '.join(required)}: such meshes cannot be "
+                              "read without Blender")
+    moved = [e for e in document.get("extensionsUsed", []) if e in GEOMETRY_EXTENSIONS]
+    if moved:
+        raise UnsupportedGltf(path, "extensionsUsed", f"{', '.join(moved)}: such meshes cannot be read without Blender")
     reader = _Accessors(document, binary, path)
     meshes = document.get("meshes", [])
     nodes = document.get("nodes", [])
@@ -60,16 +71,20 @@ def read_gltf_triangles(path: str | os.PathLike, data: bytes | None = None) -> n
             raise InputError(path, f"nodes[{node}].mesh", f"no mesh {m!r} (the file has {len(meshes)})")
         for p, primitive in enumerate(meshes[m].get("primitives", [])):
             where = f"meshes[{m}].primitives[{p}]"
-            if any(e in COMPRESSION for e in primitive.get("extensions", {})):
-                raise UnsupportedGltf(path, where, "compressed primitive cannot be decoded without Blender")
             mode = primitive.get("mode", TRIANGLES)
             if mode not in (TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN) or "POSITION" not in primitive.get("attributes", {}):
                 continue
-            V = reader.read(primitive["attributes"]["POSITION"], f"{where}.attributes.POSITION")
+            position = primitive["attributes"]["POSITION"]
+            if any(e in COMPRESSION for e in primitive.get("extensions", {})) and not reader.has_data(position):
+                # compressed without the uncompressed fallback the spec allows when not required
+                raise UnsupportedGltf(path, where, "compressed primitive cannot be decoded without Blender")
+            V = reader.read(position, f"{where}.attributes.POSITION")
             if V.shape[1] != 3:
                 raise InputError(path, f"{where}.attributes.POSITION", f"expected VEC3 positions, found {V.shape[1]} values")
+            if not np.all(np.isfinite(V)):
+                raise InputError(path, f"{where}.attributes.POSITION", "non-finite vertex coordinate")
             if "indices" in primitive:
-                idx = reader.read(primitive["indices"], f"{where}.indices").reshape(-1).astype(np.int64)
+                idx = reader.read(primitive["indices"], f"{where}.indices", unsigned=True).reshape(-1).astype(np.int64)
             else:
                 idx = np.arange(len(V))
             if len(idx) and (idx.min() < 0 or idx.max() >= len(V)):
@@ -181,17 +196,29 @@ class _Accessors:
         self.document, self.binary, self.path = document, binary, path
         self._buffers: dict[int, bytes] = {}
 
-    def read(self, index, where: str) -> np.ndarray:
-        """Accessor ``index`` as ``[count, width]`` (float32 where it is normalised)."""
+    def _accessor(self, index, where: str) -> dict:
         accessors = self.document.get("accessors", [])
         if not isinstance(index, int) or not 0 <= index < len(accessors):
             raise InputError(self.path, where, f"no accessor {index!r} (the file has {len(accessors)})")
-        a = accessors[index]
+        return accessors[index]
+
+    def has_data(self, index) -> bool:
+        """Whether accessor ``index`` holds values of its own (a buffer view or sparse ones)."""
+        a = self._accessor(index, "accessors")
+        return "bufferView" in a or "sparse" in a
+
+    def read(self, index, where: str, unsigned: bool = False) -> np.ndarray:
+        """Accessor ``index`` as ``[count, width]`` (float32 where it is normalised); ``unsigned``:
+        only unsigned integer components are allowed (indices)."""
+        a = self._accessor(index, where)
         here = f"accessors[{index}]"
         dtype, width, count = COMPONENTS.get(a.get("componentType")), WIDTH.get(a.get("type")), a.get("count")
         if dtype is None or width is None or not isinstance(count, int) or count < 0:
             raise InputError(self.path, here, f"componentType {a.get('componentType')!r}, type {a.get('type')!r}, "
                              f"count {count!r}: expected a glTF component type, SCALAR/VECn and a count")
+        if unsigned and dtype not in (np.uint8, np.uint16, np.uint32):
+            raise InputError(self.path, here, f"indices must be unsigned bytes, shorts or ints, found "
+                             f"componentType {a.get('componentType')}")
         if "bufferView" in a:
             values = self._view_values(a, dtype, width, count, here)
         else:  # all zeros, then the sparse values (the spec's initialisation)
@@ -213,7 +240,7 @@ class _Accessors:
 
     def _view_values(self, a: dict, dtype, width: int, count: int, here: str) -> np.ndarray:
         views = self.document.get("bufferViews", [])
-        v = a["bufferView"]
+        v = a.get("bufferView")
         if not isinstance(v, int) or not 0 <= v < len(views):
             raise InputError(self.path, f"{here}.bufferView", f"no buffer view {v!r} (the file has {len(views)})")
         view = views[v]
@@ -221,6 +248,9 @@ class _Accessors:
         start = view.get("byteOffset", 0) + a.get("byteOffset", 0)
         item = np.dtype(dtype).itemsize * width
         stride = view.get("byteStride") or item
+        if not isinstance(start, int) or start < 0 or not isinstance(stride, int) or stride < item:
+            raise InputError(self.path, here, f"byte offset {start!r} and stride {stride!r}: expected an offset "
+                             f">= 0 and a stride of at least the {item}-byte element")
         need = start + (count - 1) * stride + item if count else start
         if need > view.get("byteOffset", 0) + view.get("byteLength", 0) or need > len(data):
             raise InputError(self.path, here, f"{count} elements of {item} bytes (stride {stride}) run past "
@@ -255,5 +285,8 @@ class _Accessors:
             elif "://" in uri:
                 raise InputError(self.path, f"buffers[{index}].uri", f"{uri[:60]!r} is not on the local disk")
             else:
-                self._buffers[index] = read_bytes(self.path.parent / unquote(uri))
+                target = self.path.parent / unquote(uri)
+                if not target.is_file():
+                    raise InputError(self.path, f"buffers[{index}].uri", f"{target} does not exist")
+                self._buffers[index] = read_bytes(target)
         return self._buffers[index]

@@ -52,7 +52,8 @@ class CameraStack:
         self.R = np.stack([c.R for c in cams])            # [V, 3, 3]
         self.C = np.stack([c.C for c in cams])            # [V, 3]
         self.K = np.stack([c.K for c in cams])            # [V, 3, 3]
-        self.pinhole = all(not np.any(c.dist) for c in cams)
+        # (a fisheye lens bends rays even with zero coefficients: r -> atan(r))
+        self.pinhole = all(c.model != "fisheye" and not np.any(c.dist) for c in cams)
         # Cameras of one distortion model are distorted in one pass, coefficients per point.
         models = {c.model for c in cams}
         self.model = models.pop() if len(models) == 1 else None
