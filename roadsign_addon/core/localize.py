@@ -291,42 +291,33 @@ def _group_points(members: list[int], cams: list[Camera], views: dict[int, _View
     V = len(members)
     if V < 2:
         return np.zeros((0, 3))
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     feats = [views[i].features for i in members]
     offsets = np.cumsum([0] + [len(f) for f in feats])
-    parent = np.arange(offsets[-1])
-
-    def find(a):
-        root = a
-        while parent[root] != root:
-            root = parent[root]
-        while parent[a] != root:
-            parent[a], a = root, parent[a]
-        return root
-
+    n = int(offsets[-1])
+    if n == 0:
+        return np.zeros((0, 3))
+    # Keypoints are nodes, matches edges; each connected component is one multi-view track.
+    # Components are numbered by their lowest keypoint, so the tracks keep a stable order.
+    ends = [np.zeros((0,), np.int64)], [np.zeros((0,), np.int64)]
     for a in range(V):
         for b in range(a + 1, V):
             pairs = match_pair(cams[a], feats[a], cams[b], feats[b], settings.ratio, settings.epipolar_px)
-            for pa, pb in pairs:
-                ra, rb = find(offsets[a] + pa), find(offsets[b] + pb)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
-    if offsets[-1] == 0:
-        return np.zeros((0, 3))
-    roots = np.array([find(i) for i in range(offsets[-1])])
+            ends[0].append(offsets[a] + pairs[:, 0])
+            ends[1].append(offsets[b] + pairs[:, 1])
+    ea, eb = np.concatenate(ends[0]), np.concatenate(ends[1])
+    graph = coo_matrix((np.ones(len(ea)), (ea, eb)), shape=(n, n))
+    n_tracks, track_of = connected_components(graph, directed=False)
     view_of = np.repeat(np.arange(V), np.diff(offsets))
-    uniq, inverse, counts = np.unique(roots, return_inverse=True, return_counts=True)
-    tracks = np.flatnonzero(counts >= 2)
-    if len(tracks) == 0:
-        return np.zeros((0, 3))
-    uv = np.full((len(uniq), V, 2), np.nan)
-    mask = np.zeros((len(uniq), V), bool)
-    conflict = np.zeros(len(uniq), bool)
-    for node in range(offsets[-1]):
-        t, v = inverse[node], view_of[node]
-        if mask[t, v]:
-            conflict[t] = True  # two keypoints of one photo in one track: ambiguous, dropped
-        mask[t, v] = True
-        uv[t, v] = feats[v].uv[node - offsets[v]]
+    per_view = np.zeros((n_tracks, V), np.int64)
+    np.add.at(per_view, (track_of, view_of), 1)
+    counts = per_view.sum(axis=1)
+    conflict = (per_view > 1).any(axis=1)   # two keypoints of one photo in one track: ambiguous, dropped
+    mask = per_view > 0
+    uv = np.full((n_tracks, V, 2), np.nan)
+    uv[track_of, view_of] = np.concatenate([f.uv for f in feats])
     keep = (counts >= 2) & ~conflict
     if not keep.any():
         return np.zeros((0, 3))
