@@ -44,3 +44,26 @@ def test_poles_stand_on_the_mesh_ground(located):
         assert "assumed_mount_height" not in sign.quality
         assert abs(sign.pole_base[2] - 0.0) < 0.2  # the synthetic streets are at height 0
         assert 1.5 < sign.center[2] - sign.pole_base[2] < 3.6
+
+
+def test_the_localisation_benchmark_reports_both_variants_and_the_whole_photo_alternative(ci_scene):
+    import math
+
+    from training.bench.localization import format_table, run_benchmark
+
+    r = run_benchmark(ci_scene, repeats=2)
+    assert r["setup"]["repeats"] == 2
+    for name in ("ours", "paper"):
+        assert r[name]["signs_located"] > 0 and r[name]["ms_per_sign"] > 0
+    # the paper's tilted plane cannot stand as upright as ours
+    assert r["ours"]["orientation_error_deg"]["median"] < r["paper"]["orientation_error_deg"]["median"]
+    truth = json.loads((ci_scene / "ground_truth.json").read_text())
+    dets, _ = stand_in_detections(truth, read_poses(ci_scene / "cameras.xml"), 2.0, 0.05, 0)
+    w = r["whole_photo_matching"]
+    assert w["describe_s_per_photo"] > 0 and w["match_s_per_pair"] > 0
+    assert w["photos"] == len({d.photo for d in dets})      # every photo with a box is described
+    assert math.isclose(r["speedup_vs_whole_photo"], w["s_per_sign"] * 1000 / r["ours"]["ms_per_sign"])
+    e = r["epipolar_filter"]
+    assert e["ratio+epipolar"]["matches"] <= e["ratio"]["matches"]
+    table = format_table(r)
+    assert f"boxes are {r['speedup_vs_whole_photo']:.0f}x faster" in table and "median of 2 runs" in table

@@ -126,30 +126,34 @@ def _on_plate(ca, uva, cb, uvb, centre, normal, extent):
     return (np.linalg.norm(pa - pb, axis=1) < 0.03) & (np.linalg.norm(pa - centre, axis=1) < 0.6 * extent)
 
 
-def whole_photo_time(poses, photos, dets, gt_ids, max_pairs: int = 4) -> dict:
+def whole_photo_time(poses, photos, dets, gt_ids, max_pairs: int = 4, repeats: int = 1) -> dict:
     """Seconds per sign when SIFT runs on whole photos and whole photos are matched (amortised).
 
     Every photo that shows a sign is described once; every pair of photos sharing a sign is
-    matched. A few pairs are timed and the rest extrapolated (each costs about the same).
+    matched. A few pairs are timed and the rest extrapolated (each costs about the same); the
+    timing is taken ``repeats`` times and the medians kept, as for the localisation it is set against.
     """
     import cv2
 
     photos_used = sorted({d.photo for d in dets})
     sample = photos_used[: max(2, min(len(photos_used), max_pairs + 1))]
     sift = cv2.SIFT_create()
-    t0 = time.perf_counter()
-    desc = {}
-    for name in sample:
-        gray = cv2.imread(str(photo_path(photos, name)), cv2.IMREAD_GRAYSCALE)
-        desc[name] = sift.detectAndCompute(gray, None)[1]
-    describe_s = (time.perf_counter() - t0) / len(sample)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
-    t0 = time.perf_counter()
-    timed = 0
-    for a, b in zip(sample, sample[1:]):
-        matcher.knnMatch(desc[a], desc[b], k=2)
-        timed += 1
-    match_s = (time.perf_counter() - t0) / max(timed, 1)
+    describe_runs, match_runs = [], []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        desc = {}
+        for name in sample:
+            gray = cv2.imread(str(photo_path(photos, name)), cv2.IMREAD_GRAYSCALE)
+            desc[name] = sift.detectAndCompute(gray, None)[1]
+        describe_runs.append((time.perf_counter() - t0) / len(sample))
+        t0 = time.perf_counter()
+        timed = 0
+        for a, b in zip(sample, sample[1:]):
+            matcher.knnMatch(desc[a], desc[b], k=2)
+            timed += 1
+        match_runs.append((time.perf_counter() - t0) / max(timed, 1))
+    describe_s, match_s = float(np.median(describe_runs)), float(np.median(match_runs))
     pairs = set()
     by_sign: dict[int, set] = {}
     for d, g in zip(dets, gt_ids):
@@ -184,7 +188,7 @@ def run_benchmark(scene: Path, jitter_px: float = 2.0, drop: float = 0.05, seed:
         scored["seconds_total_median"] = float(np.median(times))
         scored["ms_per_sign"] = 1000 * float(np.median(times)) / max(len(inv.signs), 1)
         results[name] = scored
-    whole = whole_photo_time(poses, photos, dets, gt_ids)
+    whole = whole_photo_time(poses, photos, dets, gt_ids, repeats=repeats)
     results["whole_photo_matching"] = whole
     results["speedup_vs_whole_photo"] = whole["s_per_sign"] * 1000 / results["ours"]["ms_per_sign"]
     results["epipolar_filter"] = epipolar_gain(poses, photos, dets, gt_ids, truth, poses.georef)
