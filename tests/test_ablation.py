@@ -44,6 +44,7 @@ def test_rows_train_equal_iterations_on_their_data_and_resume(ci_scene, tmp_path
         assert state["map"] == 0.5 and state["config"] == f"{r['variant']}-r18"
     table = ablation.format_table(rows)
     assert "| +SD | faster-r18 | yes | 0.500 | 0.400 | 0.600 | - | 0.897 |" in table
+    assert "4 iterations from scratch, learning rate 0.01, 96 px crops" in table
     # A second run finds the rows done and trains nothing.
     asked.clear()
     again = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],

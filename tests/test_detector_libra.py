@@ -385,3 +385,15 @@ def test_balanced_l1_box_loss_is_summed_over_positives_per_sampled_roi():
     _, smooth = heads.fastrcnn_loss(logits, regression, labels, targets)
     want = F.smooth_l1_loss(pred, torch.cat(targets)[rows], beta=1 / 9, reduction="sum") / 6
     assert smooth.item() == pytest.approx(want.item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("box_loss", ["smooth_l1", "balanced_l1"])
+def test_a_batch_without_any_roi_gives_zero_losses_that_still_backpropagate(box_loss):
+    # images without signs and an RPN that proposes nothing: no RoI at all
+    heads = tiny_faster_rcnn("iou_balanced", box_loss).roi_heads
+    logits, regression = torch.zeros(0, 4, requires_grad=True), torch.zeros(0, 16, requires_grad=True)
+    empty = [torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.int64)]
+    cls_loss, box_loss_value = heads.fastrcnn_loss(logits, regression, empty, [torch.zeros(0, 4), torch.zeros(0, 4)])
+    assert cls_loss.item() == 0.0 and box_loss_value.item() == 0.0
+    (cls_loss + box_loss_value).backward()
+    assert logits.grad is not None and regression.grad is not None

@@ -76,7 +76,7 @@ def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: i
                "map": scored["map"], "coco_ap50": scored["coco_ap50"],
                "ap": {c: v["ap"] for c, v in scored["classes"].items()}, "paper_map": PAPER_MAP[name],
                "iterations": per_epoch * EPOCHS, "train_scenes": train_scenes, "test_scenes": test_scenes,
-               "sd_per_class": sd_per_class if with_sd else 0, "tile": tile, "checkpoint": str(model)}
+               "sd_per_class": sd_per_class if with_sd else 0, "tile": tile, "lr": lr, "checkpoint": str(model)}
         write_text_atomic(done, json.dumps(row, indent=1))
         results.append(row)
     return results
@@ -94,7 +94,8 @@ def format_table(rows: list[dict]) -> str:
                      f"{f(r['ap'].get('mandatory'))} | {r['paper_map']:.3f} |")
     if rows:
         r = rows[0]
-        lines.append(f"\nEach row: {r['iterations']} iterations from scratch, {r['tile']} px crops, trained on "
+        rate = f", learning rate {r['lr']:g}" if "lr" in r else ""
+        lines.append(f"\nEach row: {r['iterations']} iterations from scratch{rate}, {r['tile']} px crops, trained on "
                      f"scenes {r['train_scenes']}, tested on held-out scenes {r['test_scenes']}.")
     return "\n".join(lines)
 

@@ -164,6 +164,10 @@ class RoIHeads(tv_roi_heads.RoIHeads):
             box_regression: ``[R, 4 (K+1)]`` class-specific encoded deltas.
             labels: per image ``[R_i]`` int64; regression_targets: per image ``[R_i, 4]``.
         """
+        if sum(len(x) for x in labels) == 0:
+            # No RoI in the whole batch (images without signs and an RPN that proposes nothing):
+            # nothing to learn from, and the losses below would be 0 / 0.
+            return class_logits.sum() * 0.0, box_regression.sum() * 0.0
         if self.box_loss == "smooth_l1":
             return tv_roi_heads.fastrcnn_loss(class_logits, box_regression, labels, regression_targets)
         labels = torch.cat(labels)  # [R]
