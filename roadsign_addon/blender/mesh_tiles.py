@@ -78,14 +78,10 @@ def import_3d_tiles(tileset_path: str | os.PathLike, scene: bpy.types.Scene,
                     progress: Progress | None = None) -> list[bpy.types.Object]:
     """The finest level of detail of a 3D Tiles tileset (b3dm / glb / glTF content), one object
     per content file (see ``core/tileset.py`` for which tiles and which frame)."""
-    from ..core.poses.cc_metadata import read_metadata
-    from ..core.tileset import content_kind, read_b3dm, read_tileset, tileset_frame
+    from ..core.tileset import content_kind, placed_tileset, read_b3dm
 
-    tileset = read_tileset(tileset_path)
-    metadata_path = tileset.path.parent / "metadata.xml"
-    metadata = read_metadata(metadata_path) if metadata_path.is_file() else None
     scene_georef = scene_georeference(scene)
-    F, tiles_georef = tileset_frame(tileset, scene_georef.crs if scene_georef else None, metadata)
+    tileset, F, tiles_georef = placed_tileset(tileset_path, scene_georef.crs if scene_georef else None)
     shift, georef_to_store = scene_shift(scene, tiles_georef, tileset.path, "root", "the tiles")
 
     with tempfile.TemporaryDirectory(prefix="roadsign-tiles-") as scratch:

@@ -165,13 +165,9 @@ def _tileset_triangles(tileset_path: Path, georef: Georeference):
     """``((tileset.json, "root"), the tiles' georeference, triangles [T, 3, 3] in its local frame)``:
     each content's glTF triangles through y-up to z-up, its placement and the tileset frame."""
     from .gltf_mesh import read_gltf_triangles
-    from .poses.cc_metadata import read_metadata
-    from .tileset import Y_UP_TO_Z_UP, content_kind, read_b3dm, read_tileset, tileset_frame
+    from .tileset import Y_UP_TO_Z_UP, content_kind, placed_tileset, read_b3dm
 
-    tileset = read_tileset(tileset_path)
-    metadata_path = tileset.path.parent / "metadata.xml"
-    metadata = read_metadata(metadata_path) if metadata_path.is_file() else None
-    F, tiles_georef = tileset_frame(tileset, georef.crs, metadata)
+    tileset, F, tiles_georef = placed_tileset(tileset_path, georef.crs)
     parts = []
     for content in tileset.contents:
         glb = read_b3dm(content.path).glb if content_kind(content) == "b3dm" else None

@@ -458,6 +458,18 @@ def tileset_frame(tileset: Tileset, scene_crs: str | None = None,
     return F, georef
 
 
+def placed_tileset(path: str | os.PathLike, scene_crs: str | None = None) -> tuple[Tileset, np.ndarray, Georeference]:
+    """``(tileset, F, georef)`` of the tileset JSON at ``path``: its finest contents and the frame
+    :func:`tileset_frame` puts it in, a ContextCapture ``metadata.xml`` beside it naming the CRS."""
+    from .poses.cc_metadata import read_metadata
+
+    tileset = read_tileset(path)
+    metadata_path = tileset.path.parent / "metadata.xml"
+    metadata = read_metadata(metadata_path) if metadata_path.is_file() else None
+    F, georef = tileset_frame(tileset, scene_crs, metadata)
+    return tileset, F, georef
+
+
 def geocentric_from_geodetic(lat_deg: float, lon_deg: float, height: float) -> np.ndarray:
     """The WGS84 ECEF coordinates ``[3]`` of a latitude, longitude (degrees) and ellipsoidal height."""
     from .poses.metashape import WGS84_INVERSE_FLATTENING, WGS84_SEMI_MAJOR_M
