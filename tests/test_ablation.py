@@ -44,12 +44,16 @@ def test_rows_train_equal_iterations_on_their_data_and_resume(ci_scene, tmp_path
         assert state["map"] == 0.5 and state["config"] == f"{r['variant']}-r18"
     table = ablation.format_table(rows)
     assert "| +SD | faster-r18 | yes | 0.500 | 0.400 | 0.600 | - | 0.897 |" in table
-    assert "4 iterations from scratch, learning rate 0.01, 96 px crops" in table
+    assert "4 iterations from scratch, learning rate 0.005, 96 px crops" in table
     # A second run finds the rows done and trains nothing.
     asked.clear()
     again = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],
                                   progress=False)
     assert asked == [] and again == rows
+    # Another rate would compare rows trained differently: refused, naming the row's file.
+    with pytest.raises(InputError, match=r"faster.result\.json.*trained with lr 0\.005.*0\.01"):
+        ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, lr=0.01, rows=["Faster"],
+                              progress=False)
 
 
 def test_test_scenes_must_be_held_out(tmp_path):

@@ -172,8 +172,8 @@ def test_pinhole_rectification_by_homography_equals_projecting_every_sample():
     rights = np.stack([-np.sin(yaws), np.cos(yaws), np.zeros(3)], axis=1)
     stack = CameraStack(cams)
     assert stack.pinhole
-    warped = _warped_crops(stack, centre, rights, 0.9, views, 32)
-    remapped = _remapped_crops(stack, centre, rights, 0.9, views, 32)
+    warped = _warped_crops(stack, centre, rights, 0.9, views, 32).astype(np.float64)
+    remapped = _remapped_crops(stack, centre, rights, 0.9, views, 32).astype(np.float64)
     assert warped.shape == remapped.shape == (4, 3, 32, 32, 3)
     # both interpolate bilinearly at 1/32 px: noise crops differ by rounding only
     assert np.abs(warped - remapped).mean() < 0.5 and np.percentile(np.abs(warped - remapped), 99) <= 4

@@ -93,3 +93,24 @@ def test_ratio_test_and_unique_targets():
     assert sorted(pairs[:, 1].tolist()) == [0, 1]
     ambiguous = Features(np.zeros((2, 2)), np.vstack([d[0], d[0]]))
     assert len(ratio_matches(Features(np.zeros((1, 2)), d[:1]), ambiguous)) == 0
+
+
+def test_ratio_matches_agree_with_brute_force_distances():
+    # The matrix-product distances must give exactly the brute-force answer: same nearest
+    # neighbour, same ratio decisions, same winner of every contested target.
+    rng = np.random.default_rng(4)
+    raw = rng.random((120, 128)).astype(np.float32) ** 3
+    desc = np.sqrt(raw / raw.sum(axis=1, keepdims=True))
+    noisy = np.abs(desc[rng.permutation(120)[:90]] + rng.normal(0, 0.03, (90, 128))).astype(np.float32)
+    a, b = Features(np.zeros((120, 2)), desc), Features(np.zeros((90, 2)), noisy)
+    d2 = ((desc[:, None, :].astype(np.float64) - noisy[None].astype(np.float64)) ** 2).sum(axis=2)
+    order = np.argsort(d2, axis=1)
+    rows = np.arange(len(desc))
+    best, second = d2[rows, order[:, 0]], d2[rows, order[:, 1]]
+    passing = np.flatnonzero(np.sqrt(best) < 0.8 * np.sqrt(second))
+    expected = {}
+    for i in sorted(passing, key=lambda i: best[i]):
+        expected.setdefault(int(order[i, 0]), int(i))   # the nearer claimant keeps a target
+    pairs = ratio_matches(a, b, 0.8)
+    assert 40 < len(pairs) <= 90
+    assert sorted(map(tuple, pairs.tolist())) == sorted((i, j) for j, i in expected.items())

@@ -99,3 +99,21 @@ def test_a_fisheye_camera_with_zero_coefficients_still_bends_rays():
     assert not stack.pinhole
     X = CENTRE + np.array([[0.0, 0.0, 0.0], [6.0, 4.0, 3.0]])
     np.testing.assert_allclose(stack.project(X)[0], cam.project(X), atol=1e-9)
+
+
+def test_pinhole_box_residuals_equal_the_general_projection_even_behind_a_camera():
+    cams = cameras()
+    # A fifth camera behind the plate's centre looking away from it: its box is undefined.
+    away = CENTRE - 3.0 * NORMAL
+    cams.append(Camera("behind.jpg", 1600, 1200, cams[0].K, [], look_at(away, away - NORMAL), away))
+    stack = CameraStack(cams)
+    assert stack.pinhole
+    boxes = np.nan_to_num(true_boxes(cams[:4]), nan=0.0)
+    boxes = np.vstack([boxes, [[700.0, 500.0, 760.0, 560.0]]])
+    model = PlateResiduals("prohibitory", stack, boxes, True, YAW)
+    p = np.array([*(CENTRE + [0.05, 0.0, -0.02]), 0.45, YAW - 0.1])
+    general = predicted_boxes(cams, model.outline(p)[0])
+    assert np.isnan(general[4]).all() and np.isfinite(general[:4]).all()
+    expected = np.where(model.measured, np.nan_to_num((general - boxes).ravel() / 2.0, nan=1e3), 0.0)
+    np.testing.assert_allclose(model.box_residual(p), expected, rtol=1e-12, atol=1e-9)
+    assert np.all(model.jacobian(p).reshape(5, 4, -1)[4] == 0.0)

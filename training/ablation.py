@@ -40,7 +40,7 @@ def row_folder(name: str) -> str:
 
 
 def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: int, depth: int = 18,
-                 tile: int = 256, iterations: int = 1200, lr: float = 0.01, batch_size: int = 2,
+                 tile: int = 256, iterations: int = 1200, lr: float = 0.005, batch_size: int = 2,
                  threads: int = 0, rows=None, progress: bool = True) -> list[dict]:
     from .data.specs import dataset_from_specs, parse_data_spec
     from .heldout import evaluate_on_scenes
@@ -61,7 +61,12 @@ def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: i
         folder = out / row_folder(name)
         done = folder / "result.json"
         if done.is_file():
-            results.append(json.loads(done.read_text()))
+            row = json.loads(done.read_text())
+            _check_same_size(done, row, {"iterations": per_epoch * EPOCHS, "train_scenes": train_scenes,
+                                         "test_scenes": test_scenes, "tile": tile, "lr": lr,
+                                         "sd_per_class": sd_per_class if with_sd else 0,
+                                         "config": f"{variant}-r{depth}"})
+            results.append(row)
             continue
         specs = [f"scenes:{train_scenes}"] + ([f"sd:{sd_per_class}"] if with_sd else [])
         data = dataset_from_specs(specs, crop=tile, seed=0, train=True, progress=progress,
@@ -80,6 +85,15 @@ def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: i
         write_text_atomic(done, json.dumps(row, indent=1))
         results.append(row)
     return results
+
+
+def _check_same_size(path: Path, row: dict, wanted: dict) -> None:
+    """A row resumed from ``--out`` must have been trained as this run would train it: a table
+    mixing sizes or rates would compare nothing."""
+    for key, value in wanted.items():
+        if key in row and row[key] != value:
+            raise InputError(path, key, f"this row was trained with {key} {row[key]!r}, this run asks for "
+                                        f"{value!r}; give another --out or the same settings")
 
 
 def format_table(rows: list[dict]) -> str:
@@ -108,7 +122,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--depth", type=int, default=18, choices=(18, 50, 101))
     parser.add_argument("--tile", type=int, default=256, help="training crop size")
     parser.add_argument("--iterations", type=int, default=1200, help="iterations per row")
-    parser.add_argument("--lr", type=float, default=0.01)
+    # 0.01 trains the dense-anchor rows but sent +BL&GA's losses to 10-200 once warm-up ended
+    # (600 iterations, 256 px crops); every row must share one rate, so the default is the
+    # one all six train at.
+    parser.add_argument("--lr", type=float, default=0.005)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--rows", nargs="*", metavar="ROW", help="only these rows (e.g. Faster +BL)")
 

@@ -358,19 +358,25 @@ def _warped_crops(stack: CameraStack, centre, rights, side: float, views, n: int
     A = _texture_grid(side, n)
     up = np.array([0.0, 0.0, 1.0])
     corners = np.array([[0, 0, 1], [n - 1, 0, 1], [0, n - 1, 1], [n - 1, n - 1, 1]], dtype=np.float64).T
-    out = []
-    for view, K, R, C in zip(views, stack.K, stack.R, stack.C):
-        # camera coordinates of plate point (a, b): R (centre - C) + a R right + b R up
-        plane = np.stack([rights @ R.T, np.broadcast_to(R @ up, rights.shape),
-                          np.broadcast_to(R @ (centre - C), rights.shape)], axis=2) @ A   # [Y, 3, 3]
-        if not np.all((plane @ corners)[:, 2] > 0):   # z is linear over the square: corners suffice
+    # camera coordinates of plate point (a, b): R (centre - C) + a R right + b R up, for every
+    # view and hypothesis at once: columns [V, Y, 3, 3] (right, up, centre) times A
+    plane = np.empty((len(stack.R), len(rights), 3, 3))
+    plane[..., 0] = np.einsum("vij,yj->vyi", stack.R, rights)
+    plane[..., 1] = (stack.R @ up)[:, None, :]
+    plane[..., 2] = np.einsum("vij,vj->vi", stack.R, centre - stack.C)[:, None, :]
+    plane = plane @ A
+    in_front = ((plane @ corners)[:, :, 2] > 0).all(axis=(1, 2))   # z is linear over the square: corners suffice
+    out = np.empty((int(in_front.sum()), len(rights), n, n, 3), np.uint8)
+    k = 0
+    for view, K, planes, front in zip(views, stack.K, plane, in_front):
+        if not front:
             continue
         shift = np.array([[1.0, 0.0, -view.crop_origin[0]], [0.0, 1.0, -view.crop_origin[1]], [0.0, 0.0, 1.0]])
-        H = shift @ K @ plane                                                              # [Y, 3, 3]
-        img = [cv2.warpPerspective(view.crop, h, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                   borderMode=cv2.BORDER_REPLICATE) for h in H]
-        out.append(np.stack(img).astype(np.float64))
-    return np.stack(out) if out else np.zeros((0, len(rights), n, n, 3))
+        for y, h in enumerate(shift @ K @ planes):                                        # [Y, 3, 3]
+            out[k, y] = cv2.warpPerspective(view.crop, h, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                            borderMode=cv2.BORDER_REPLICATE)
+        k += 1
+    return out
 
 
 def _remapped_crops(stack: CameraStack, centre, rights, side: float, views, n: int) -> np.ndarray:
@@ -390,8 +396,8 @@ def _remapped_crops(stack: CameraStack, centre, rights, side: float, views, n: i
         # All hypotheses in one remap: their maps stacked one above the other.
         maps = uv.reshape(len(rights) * n, n, 2).astype(np.float32)
         img = cv2.remap(view.crop, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        out.append(img.reshape(len(rights), n, n, 3).astype(np.float64))
-    return np.stack(out) if out else np.zeros((0, len(rights), n, n, 3))
+        out.append(img.reshape(len(rights), n, n, 3))
+    return np.stack(out) if out else np.zeros((0, len(rights), n, n, 3), np.uint8)
 
 
 def _artwork(sign_class: str, size: float, n: int) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -419,12 +425,16 @@ def _similarity(rectified: np.ndarray, mask: np.ndarray, refs: np.ndarray) -> np
     (zeros without views)."""
     if rectified.shape[0] == 0:
         return np.zeros((len(refs), rectified.shape[1]))
-    got = rectified[:, :, mask, :]                                    # [V, Y, M, 3]
-    got = got - got.mean(axis=2, keepdims=True)
-    got = got.reshape(got.shape[0], got.shape[1], -1)                 # [V, Y, M * 3]
-    norm = np.linalg.norm(got, axis=2)                                # [V, Y]
-    ncc = (refs @ got.reshape(-1, got.shape[2]).T).reshape(len(refs), *norm.shape)   # [A, V, Y]
-    ncc = np.divide(ncc, norm[None], out=np.zeros(ncc.shape), where=norm[None] > 0)
+    V, Y = rectified.shape[:2]
+    got = rectified[:, :, mask, :].astype(np.float64)                  # [V, Y, M, 3]
+    M = got.shape[2]
+    # The artworks are mean-free in each channel, so the crops' means drop out of the products;
+    # only the crops' norms need centring: |g - mean|^2 = sum g^2 - M * sum mean^2.
+    flat = got.reshape(V * Y, M * 3)
+    means = got.sum(axis=2).reshape(V * Y, 3) / M
+    norm = np.sqrt(np.maximum(np.einsum("ij,ij->i", flat, flat) - M * (means * means).sum(axis=1), 0.0))
+    ncc = (refs @ flat.T).reshape(len(refs), V, Y)                     # [A, V, Y]
+    ncc = np.divide(ncc, norm.reshape(V, Y)[None], out=np.zeros(ncc.shape), where=norm.reshape(V, Y)[None] > 0)
     return ncc.mean(axis=1)
 
 

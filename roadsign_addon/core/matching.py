@@ -80,12 +80,19 @@ def ratio_matches(a: Features, b: Features, ratio: float = LOWE_RATIO) -> np.nda
     """
     if len(a) == 0 or len(b) < 2:
         return np.zeros((0, 2), int)
-    d2 = ((a.descriptors[:, None, :] - b.descriptors[None, :, :]) ** 2).sum(axis=2)
-    order = np.argsort(d2, axis=1)[:, :2]
+    # Squared distances as |a|^2 + |b|^2 - 2 a.b: one matrix product instead of an [Na, Nb, 128]
+    # difference array (float64, so the cancellation costs nothing the ratio test would notice).
+    A, B = a.descriptors.astype(np.float64), b.descriptors.astype(np.float64)
+    d2 = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None] - 2.0 * (A @ B.T)
+    np.maximum(d2, 0.0, out=d2)
     rows = np.arange(len(a))
-    best, second = d2[rows, order[:, 0]], d2[rows, order[:, 1]]
+    two = np.argpartition(d2, 1, axis=1)[:, :2]        # the two nearest, in either order
+    near = d2[rows[:, None], two]
+    first = np.argmin(near, axis=1)
+    nearest = two[rows, first]
+    best, second = near[rows, first], near[rows, 1 - first]
     keep = np.sqrt(best) < ratio * np.sqrt(second)
-    pairs = np.column_stack([rows[keep], order[keep, 0]])
+    pairs = np.column_stack([rows[keep], nearest[keep]])
     dist = best[keep]
     # Unique targets: sort by distance, keep the first claimant of each b index.
     by_dist = np.argsort(dist, kind="stable")

@@ -116,6 +116,16 @@ class PlateResiduals:
         self.stack, self.boxes, self.fit_yaw, self.yaw0 = stack, boxes, fit_yaw, yaw0
         self.box_sigma_px, self.plane, self.plane_sigma_m, self.yaw_sigma = box_sigma_px, plane, plane_sigma_m, yaw_sigma
         self.measured = measured_edges(stack.cams, boxes).ravel()
+        if stack.pinhole:
+            # Pixels are h[:2] / h[2] with h = P X + t (P = K R, t = -K R C): one product per
+            # evaluation, and the Jacobian of an edge is a row of P less the edge times P's last
+            # row, over the depth. The fit calls these thousands of times on a handful of views,
+            # so fewer, larger array operations are what makes it fast.
+            self._P = stack.K @ stack.R                                                  # [V, 3, 3]
+            self._PT = self._P.transpose(0, 2, 1).copy()
+            self._t = -np.einsum("vij,vj->vi", self._P, stack.C)[:, None, :]            # [V, 1, 3]
+            self._edge_rows = self._P[:, [0, 1, 0, 1], :]                               # [V, 4, 3]
+            self._last = (None, None)
 
     def rms_px(self, p: np.ndarray) -> float:
         """RMS (px) of the measured box edges' residuals; NaN when no edge is measured."""
@@ -130,9 +140,35 @@ class PlateResiduals:
         right = np.array([-np.sin(psi), np.cos(psi), 0.0])
         return p[:3] + max(p[3], 1e-3) * (self.unit[:, :1] * right + self.unit[:, 1:2] * UP), right
 
+    def _pinhole_view(self, p: np.ndarray):
+        """For pinhole cameras: the outline's right vector, pixels ``uv [V, 2, N]`` (u row, v
+        row), depths ``z [V, N]`` and whether every point is in front of each camera ``[V]``;
+        the last parameters' result is kept, since the fit asks for the residual and then the
+        Jacobian at the same point."""
+        key = p.tobytes()
+        if self._last[0] == key:
+            return self._last[1]
+        X, right = self.outline(p)
+        h = X[None] @ self._PT + self._t                                                # [V, N, 3]
+        z = h[..., 2]
+        front = (z > 0).all(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = h[..., :2].transpose(0, 2, 1) / z[:, None, :]
+        view = (right, uv, z, front)
+        self._last = (key, view)
+        return view
+
+    def _pinhole_boxes(self, p: np.ndarray) -> np.ndarray:
+        _, uv, _, front = self._pinhole_view(p)
+        pred = np.concatenate([uv.min(axis=2), uv.max(axis=2)], axis=1)                  # [V, 4]
+        pred[~front] = np.nan
+        return pred
+
     def box_residual(self, p: np.ndarray) -> np.ndarray:
-        pred = predicted_boxes(self.stack, self.outline(p)[0])
-        r = np.nan_to_num((pred - self.boxes) / self.box_sigma_px, nan=1e3).ravel()
+        pred = self._pinhole_boxes(p) if self.stack.pinhole else predicted_boxes(self.stack, self.outline(p)[0])
+        r = ((pred - self.boxes) / self.box_sigma_px).ravel()
+        if not np.isfinite(r).all():
+            r = np.nan_to_num(r, nan=1e3)
         return np.where(self.measured, r, 0.0)
 
     def residual(self, p: np.ndarray) -> np.ndarray:
@@ -146,35 +182,24 @@ class PlateResiduals:
     def jacobian(self, p: np.ndarray) -> np.ndarray:
         """d residual / d p for pinhole cameras: each box edge follows its extreme outline point,
         so only those four points per view are differentiated."""
-        X, right = self.outline(p)
-        psi, s, st = self.yaw_of(p), max(p[3], 1e-3), self.stack
-        Xc = np.einsum("vij,vnj->vni", st.R, X[None] - st.C[:, None])   # [V, N, 3]
-        x, y, z = Xc[..., 0], Xc[..., 1], Xc[..., 2]
-        fx, sk, fy = st.K[:, 0, 0, None], st.K[:, 0, 1, None], st.K[:, 1, 1, None]
+        right, uv, z, front = self._pinhole_view(p)
+        psi, s = self.yaw_of(p), max(p[3], 1e-3)
+        views = np.arange(len(z))[:, None]
+        extreme = np.concatenate([np.argmin(uv, axis=2), np.argmax(uv, axis=2)], axis=1)   # [V, 4] x1 y1 x2 y2
+        value = uv[views, np.arange(4)[None] % 2, extreme]                                  # [V, 4] the edges
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = (fx * x + sk * y) / z
-            v = fy * y / z
-        views = np.arange(len(st.cams))[:, None]
-        extreme = np.stack([np.argmin(u, axis=1), np.argmin(v, axis=1),
-                            np.argmax(u, axis=1), np.argmax(v, axis=1)], axis=1)   # [V, 4] edges x1 y1 x2 y2
-        xe, ye, ze = x[views, extreme], y[views, extreme], z[views, extreme]        # [V, 4]
-        fx, sk, fy = fx[:, :1], sk[:, :1], fy[:, :1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-                # d(pixel)/d(camera point); even edges are u (x1, x2), odd ones v (y1, y2).
-            d_u = np.stack([fx / ze, sk / ze, -(fx * xe + sk * ye) / ze ** 2], axis=-1)
-            d_v = np.stack([np.zeros_like(ze), fy / ze, -fy * ye / ze ** 2], axis=-1)
-        d_cam = np.where((np.arange(4) % 2 == 0)[None, :, None], d_u, d_v)          # [V, 4, 3]
-        d_world = np.einsum("vek,vkj->vej", d_cam, st.R)                           # [V, 4, 3]
-        ux, uz = self.unit[extreme, 0], self.unit[extreme, 1]                      # [V, 4]
-        columns = [d_world, (d_world[..., :2] * right[:2]).sum(-1, keepdims=True) * ux[..., None]
-                   + d_world[..., 2:3] * uz[..., None]]
+            d_world = (self._edge_rows - value[..., None] * self._P[:, None, 2, :]) / z[views, extreme][..., None]
+        ux, uz = self.unit[extreme, 0], self.unit[extreme, 1]                              # [V, 4]
+        rows = np.empty((len(z), 4, len(p)))
+        rows[..., :3] = d_world
+        rows[..., 3] = (d_world[..., :2] @ right[:2]) * ux + d_world[..., 2] * uz
         if self.fit_yaw:
-            along = np.array([-np.cos(psi), -np.sin(psi)])
-            columns.append(s * ux[..., None] * (d_world[..., :2] @ along)[..., None])
-        rows = np.concatenate(columns, axis=-1)                                      # [V, 4, P]
-        rows[~np.all(z > 0, axis=1)] = 0.0   # behind a camera: the residual is a constant
+            rows[..., 4] = s * ux * (d_world[..., :2] @ np.array([-np.cos(psi), -np.sin(psi)]))
+        rows[~front] = 0.0   # behind a camera: the residual is a constant
         rows[~self.measured.reshape(-1, 4)] = 0.0
-        J = np.nan_to_num(rows.reshape(-1, len(p)) / self.box_sigma_px)
+        J = rows.reshape(-1, len(p)) / self.box_sigma_px
+        if not np.isfinite(J).all():
+            J = np.nan_to_num(J)
         if self.plane is not None:
             extra = np.zeros((1, len(p)))
             extra[0, :3] = self.plane.normal / self.plane_sigma_m
@@ -196,8 +221,6 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
     ``plane_sigma_m`` and the yaw to its normal within ``yaw_sigma_deg``. Box edges count in
     units of ``box_sigma_px`` under a soft-L1 loss, so one bad box cannot drag the sign.
     """
-    from scipy.optimize import least_squares
-
     stack = CameraStack(cams)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     s0 = float(np.median(catalogue.STANDARD_SIZES_M[sign_class]))
@@ -220,6 +243,8 @@ def fit_plate(sign_class: str, cams: list[Camera], boxes: np.ndarray, centre0, n
             x, cost = robust_levenberg_marquardt(model.residual, model.jacobian, start,
                                                  tolerance=PLATE_FIT_TOLERANCE)
         else:
+            from scipy.optimize import least_squares
+
             # Boxes carry ~2 px of error: 1e-6 relative is far finer than the answer needs.
             sol = least_squares(model.residual, start, loss="soft_l1", f_scale=1.0, max_nfev=200,
                                 ftol=1e-6, xtol=1e-6, gtol=1e-6)
