@@ -113,6 +113,7 @@ class PlateResiduals:
     def __init__(self, sign_class: str, stack: CameraStack, boxes: np.ndarray, fit_yaw: bool, yaw0: float,
                  box_sigma_px: float = 2.0, plane=None, plane_sigma_m: float = 0.02, yaw_sigma: float | None = None):
         self.unit = fitting_outline(sign_class)
+        self._across, self._up = self.unit[:, :1].copy(), self.unit[:, 1:2] * UP    # [N, 1], [N, 3]
         self.stack, self.boxes, self.fit_yaw, self.yaw0 = stack, boxes, fit_yaw, yaw0
         self.box_sigma_px, self.plane, self.plane_sigma_m, self.yaw_sigma = box_sigma_px, plane, plane_sigma_m, yaw_sigma
         self.measured = measured_edges(stack.cams, boxes).ravel()
@@ -138,7 +139,7 @@ class PlateResiduals:
         """Outline points [N, 3] and the plate's right vector (up x normal) for parameters p."""
         psi = self.yaw_of(p)
         right = np.array([-np.sin(psi), np.cos(psi), 0.0])
-        return p[:3] + max(p[3], 1e-3) * (self.unit[:, :1] * right + self.unit[:, 1:2] * UP), right
+        return p[:3] + max(p[3], 1e-3) * (self._across * right + self._up), right
 
     def _pinhole_view(self, p: np.ndarray):
         """For pinhole cameras: the outline's right vector, pixels ``uv [V, 2, N]`` (u row, v
@@ -150,10 +151,11 @@ class PlateResiduals:
             return self._last[1]
         X, right = self.outline(p)
         h = X[None] @ self._PT + self._t                                                # [V, N, 3]
-        z = h[..., 2]
-        front = (z > 0).all(axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = h[..., :2].transpose(0, 2, 1) / z[:, None, :]
+        front = (h[..., 2] > 0).all(axis=1)
+        # A view with any point behind it gets no box and no Jacobian rows, so its depths only
+        # need to be safe to divide by (no floating-point state to switch on every call).
+        z = np.where(front[:, None], h[..., 2], 1.0)
+        uv = h[..., :2].transpose(0, 2, 1) / z[:, None, :]
         view = (right, uv, z, front)
         self._last = (key, view)
         return view
@@ -169,15 +171,17 @@ class PlateResiduals:
         r = ((pred - self.boxes) / self.box_sigma_px).ravel()
         if not np.isfinite(r).all():
             r = np.nan_to_num(r, nan=1e3)
-        return np.where(self.measured, r, 0.0)
+        r[~self.measured] = 0.0
+        return r
 
     def residual(self, p: np.ndarray) -> np.ndarray:
         r = self.box_residual(p)
-        if self.plane is not None:
-            r = np.append(r, (self.plane.normal @ p[:3] - self.plane.offset) / self.plane_sigma_m)
-            if self.fit_yaw and self.yaw_sigma:
-                r = np.append(r, np.angle(np.exp(1j * (p[4] - self.yaw0))) / self.yaw_sigma)
-        return r
+        if self.plane is None:
+            return r
+        extra = [(self.plane.normal @ p[:3] - self.plane.offset) / self.plane_sigma_m]
+        if self.fit_yaw and self.yaw_sigma:
+            extra.append(np.angle(np.exp(1j * (p[4] - self.yaw0))) / self.yaw_sigma)
+        return np.concatenate([r, extra])
 
     def jacobian(self, p: np.ndarray) -> np.ndarray:
         """d residual / d p for pinhole cameras: each box edge follows its extreme outline point,
@@ -187,8 +191,7 @@ class PlateResiduals:
         views = np.arange(len(z))[:, None]
         extreme = np.concatenate([np.argmin(uv, axis=2), np.argmax(uv, axis=2)], axis=1)   # [V, 4] x1 y1 x2 y2
         value = uv[views, np.arange(4)[None] % 2, extreme]                                  # [V, 4] the edges
-        with np.errstate(divide="ignore", invalid="ignore"):
-            d_world = (self._edge_rows - value[..., None] * self._P[:, None, 2, :]) / z[views, extreme][..., None]
+        d_world = (self._edge_rows - value[..., None] * self._P[:, None, 2, :]) / z[views, extreme][..., None]
         ux, uz = self.unit[extreme, 0], self.unit[extreme, 1]                              # [V, 4]
         rows = np.empty((len(z), 4, len(p)))
         rows[..., :3] = d_world
@@ -299,7 +302,7 @@ def robust_levenberg_marquardt(residual, jacobian, x0: np.ndarray, max_iteration
                 lam = max(lam / 10.0, 1e-9)
                 break
             lam *= 10.0
-        if not improved or relative < tolerance or np.linalg.norm(step) < tolerance * (1.0 + np.linalg.norm(x)):
+        if not improved or relative < tolerance or np.sqrt(step @ step) < tolerance * (1.0 + np.sqrt(x @ x)):
             break
     return x, cost
 
