@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -208,10 +207,12 @@ def test_city_mesh_tiles_are_georeferenced_and_leave_out_the_signs(ci_scene, ci_
     assert (ci_scene / "mesh" / "Data" / "Tile_+000_+000" / "Tile_+000_+000.mtl").exists()
 
 
-def test_second_call_reuses_the_cache(ci_scene, tmp_path):
-    t = time.perf_counter()
+def test_second_call_reuses_the_cache(ci_scene, tmp_path, monkeypatch):
+    def render_again(*args, **kwargs):
+        raise AssertionError("the cached scene was rendered again")
+
+    monkeypatch.setattr(scene, "_make", render_again)
     out = scene.synth_scene("ci", 0, tmp_path / "scene", progress=False)
-    assert time.perf_counter() - t < 10.0
     assert (out / "ground_truth.json").read_bytes() == (ci_scene / "ground_truth.json").read_bytes()
     assert len(list((out / "photos").glob("*.jpg"))) == len(list((ci_scene / "photos").glob("*.jpg")))
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -343,12 +344,18 @@ def _render_all(scene, cameras, out: Path, quality: int):
     (out / "photos").mkdir(parents=True, exist_ok=True)
     (out / "index").mkdir(parents=True, exist_ok=True)
     for cam in cameras:
-        blender_camera(cam_obj, cam)
         stem = Path(cam.name).stem
-        exr = out / "index" / f"{stem}.exr"
-        _render(scene, out / cam.name, exr, quality)
-        cv2.imwrite(str(out / "index" / f"{stem}.png"), _object_index(exr))
-        exr.unlink()
+        index = out / "index" / f"{stem}.png"
+        # The index is written last, and whole (renamed into place): where it exists, the photo
+        # was finished by an earlier, interrupted run of this job.
+        if not (index.exists() and (out / cam.name).exists()):
+            blender_camera(cam_obj, cam)
+            exr = out / "index" / f"{stem}.exr"
+            _render(scene, out / cam.name, exr, quality)
+            tmp = index.with_name(f"{stem}.tmp.png")
+            cv2.imwrite(str(tmp), _object_index(exr))
+            os.replace(tmp, index)
+            exr.unlink()
         print(f"PHOTO {cam.name}", flush=True)
 
 

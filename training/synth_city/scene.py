@@ -97,16 +97,36 @@ def _link_tree(src: Path, dst: Path) -> None:
 
 
 def _make(preset_name, seed, weights, final: Path, progress: bool) -> None:
+    """Render into ``<final>.partial`` and move it into place when complete.
+
+    An interrupted render (a killed job, a session that ended) leaves its finished photos in
+    ``.partial``; the next call renders only the rest (the folder's name holds the code version,
+    so the photos kept are those this code would render). A second process rendering the same
+    scene at the same time works in its own folder instead of sharing one."""
+    import fcntl
+
     p, city, cams, georef = plan(preset_name, seed, weights)
-    work = final.with_name(final.name + f".part{os.getpid()}")
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    job = {"kind": "city", "preset": preset_name, "seed": seed, "weights": weights, "out": str(work),
-           "cameras": [_camera_json(c) for c in cams]}
-    run_render_job(job, work, progress=progress, desc=f"synth {preset_name} seed {seed}")
-    write_products(p, city, cams, georef, work)
-    shutil.rmtree(final, ignore_errors=True)
-    work.rename(final)
+    work = final.with_name(final.name + ".partial")
+    work.mkdir(parents=True, exist_ok=True)
+    lock = open(work / ".lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        work, lock = final.with_name(final.name + f".part{os.getpid()}"), None
+        shutil.rmtree(work, ignore_errors=True)
+        work.mkdir(parents=True)
+    try:
+        job = {"kind": "city", "preset": preset_name, "seed": seed, "weights": weights, "out": str(work),
+               "cameras": [_camera_json(c) for c in cams]}
+        run_render_job(job, work, progress=progress, desc=f"synth {preset_name} seed {seed}")
+        write_products(p, city, cams, georef, work)
+        (work / ".lock").unlink(missing_ok=True)
+        shutil.rmtree(final, ignore_errors=True)
+        work.rename(final)
+    finally:
+        if lock is not None:
+            lock.close()
 
 
 def _camera_json(c) -> dict:
