@@ -144,10 +144,10 @@ class Camera:
         """
         Xc = self.to_camera(X)
         z = Xc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xn = Xc[:, :2] / z[:, None]
-        xn[z <= 0] = np.nan
-        uv = self.normalized_to_pixels(distort(xn, self.dist, self.model))
+        xn = Xc[:, :2] / np.where(z > 0, z, np.nan)[:, None]   # NaN divides without a warning
+        if self.model == "fisheye" or self.dist.any():   # (a fisheye bends rays even with zeros)
+            xn = distort(xn, self.dist, self.model)
+        uv = self.normalized_to_pixels(xn)
         return (uv, z) if return_depth else uv
 
     def normalized_to_pixels(self, xy: np.ndarray) -> np.ndarray:
