@@ -242,8 +242,8 @@ def associate(cameras: dict[str, Camera], detections: list[Detection],
         keep, hit = built
         rivals = []
         if len(keep) <= settings.verify_max_views:
-            rivals = [g for g in np.flatnonzero((count == count[h]) & ~rejected)
-                      if g != h and ({a, b} & set(seeds[g].tolist())) and free[seeds[g]].all()]
+            shares = ((seeds == a) | (seeds == b)).any(axis=1) & free[seeds].all(axis=1)
+            rivals = [int(g) for g in np.flatnonzero((count == count[h]) & ~rejected & shares) if g != h]
         if rivals:
             # Few views leave room for a wrong pairing that is geometrically possible (two
             # plates facing each other across a street); among the rival proposals for the
