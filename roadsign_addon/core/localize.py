@@ -327,7 +327,7 @@ def _group_points(members: list[int], cams: list[Camera], views: dict[int, _View
 
 def _rectified_crops(sign_class, size, centre, normals: np.ndarray, views: list[_ViewData],
                      cams: list[Camera], n: int = TEXTURE_COMPARE_PX) -> np.ndarray:
-    """Photo crops resampled onto the template's texture square: ``[V, Y, n, n, 3]`` float.
+    """Photo crops resampled onto the template's texture square: ``[V, Y, n, n, 3]`` uint8 RGB.
 
     One per view and per hypothesised facing direction ``normals [Y, 3]`` of a plate at
     ``centre``; exact through the camera model (perspective and distortion undone). Views

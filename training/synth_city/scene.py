@@ -103,15 +103,15 @@ def _make(preset_name, seed, weights, final: Path, progress: bool) -> None:
     ``.partial``; the next call renders only the rest (the folder's name holds the code version,
     so the photos kept are those this code would render). A second process rendering the same
     scene at the same time works in its own folder instead of sharing one."""
-    import fcntl
-
     p, city, cams, georef = plan(preset_name, seed, weights)
     work = final.with_name(final.name + ".partial")
     work.mkdir(parents=True, exist_ok=True)
     lock = open(work / ".lock", "w")
     try:
+        import fcntl   # (POSIX; elsewhere every render works in a folder of its own)
+
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+    except (ImportError, OSError):
         lock.close()
         work, lock = final.with_name(final.name + f".part{os.getpid()}"), None
         shutil.rmtree(work, ignore_errors=True)
