@@ -358,21 +358,21 @@ def _warped_crops(stack: CameraStack, centre, rights, side: float, views, n: int
     A = _texture_grid(side, n)
     up = np.array([0.0, 0.0, 1.0])
     corners = np.array([[0, 0, 1], [n - 1, 0, 1], [0, n - 1, 1], [n - 1, n - 1, 1]], dtype=np.float64).T
-    # camera coordinates of plate point (a, b): R (centre - C) + a R right + b R up, for every
+    # pixels times depth of plate point (a, b): P centre + t + a P right + b P up, for every
     # view and hypothesis at once: columns [V, Y, 3, 3] (right, up, centre) times A
-    plane = np.empty((len(stack.R), len(rights), 3, 3))
-    plane[..., 0] = np.einsum("vij,yj->vyi", stack.R, rights)
-    plane[..., 1] = (stack.R @ up)[:, None, :]
-    plane[..., 2] = np.einsum("vij,vj->vi", stack.R, centre - stack.C)[:, None, :]
+    plane = np.empty((len(stack.P), len(rights), 3, 3))
+    plane[..., 0] = np.einsum("vij,yj->vyi", stack.P, rights)
+    plane[..., 1] = (stack.P @ up)[:, None, :]
+    plane[..., 2] = (stack.P @ centre + stack.t[:, 0])[:, None, :]
     plane = plane @ A
     in_front = ((plane @ corners)[:, :, 2] > 0).all(axis=(1, 2))   # z is linear over the square: corners suffice
     out = np.empty((int(in_front.sum()), len(rights), n, n, 3), np.uint8)
     k = 0
-    for view, K, planes, front in zip(views, stack.K, plane, in_front):
+    for view, planes, front in zip(views, plane, in_front):
         if not front:
             continue
         shift = np.array([[1.0, 0.0, -view.crop_origin[0]], [0.0, 1.0, -view.crop_origin[1]], [0.0, 0.0, 1.0]])
-        for y, h in enumerate(shift @ K @ planes):                                        # [Y, 3, 3]
+        for y, h in enumerate(shift @ planes):                                            # [Y, 3, 3]
             out[k, y] = cv2.warpPerspective(view.crop, h, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                             borderMode=cv2.BORDER_REPLICATE)
         k += 1

@@ -60,22 +60,34 @@ class CameraStack:
         if self.model is not None and not self.pinhole:
             k = max(c.dist.size for c in cams)
             self.D = np.stack([np.pad(c.dist, (0, k - c.dist.size)) for c in cams])   # [V, K]
+        # Without distortion a pixel is h[:2] / h[2] with h = P X + t (P = K R, t = -K R C): one
+        # product per call. The fit projects thousands of times onto a handful of views, so
+        # fewer, larger array operations are what makes it fast.
+        self.P = self.K @ self.R                                                        # [V, 3, 3]
+        self.PT = self.P.transpose(0, 2, 1).copy()
+        self.t = -np.einsum("vij,vj->vi", self.P, self.C)[:, None, :]                   # [V, 1, 3]
+
+    def homogeneous(self, X: np.ndarray) -> np.ndarray:
+        """World points ``[N, 3]`` -> ``P X + t`` ``[V, N, 3]``: undistorted pixels times depth."""
+        return np.asarray(X, dtype=np.float64).reshape(-1, 3)[None] @ self.PT + self.t
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """World points ``[N, 3]`` -> pixels ``[V, N, 2]`` (NaN behind a camera)."""
+        if self.pinhole:
+            h = self.homogeneous(X)
+            z = h[..., 2:3]
+            return np.where(z > 0, h[..., :2] / np.where(z > 0, z, 1.0), np.nan)
         X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
         Xc = np.einsum("vij,vnj->vni", self.R, X[None] - self.C[:, None])
         z = Xc[..., 2:3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xn = np.where(z > 0, Xc[..., :2] / z, np.nan)
-        if not self.pinhole:
-            from .camera import distort
-            if self.model is not None:
-                V, N = xn.shape[:2]
-                per_point = np.broadcast_to(self.D[:, None, :], (V, N, self.D.shape[1])).reshape(V * N, -1)
-                xn = distort(xn.reshape(-1, 2), per_point, self.model).reshape(V, N, 2)
-            else:
-                xn = np.stack([distort(xn[v], c.dist, c.model) for v, c in enumerate(self.cams)])
+        xn = np.where(z > 0, Xc[..., :2] / np.where(z > 0, z, 1.0), np.nan)
+        from .camera import distort
+        if self.model is not None:
+            V, N = xn.shape[:2]
+            per_point = np.broadcast_to(self.D[:, None, :], (V, N, self.D.shape[1])).reshape(V * N, -1)
+            xn = distort(xn.reshape(-1, 2), per_point, self.model).reshape(V, N, 2)
+        else:
+            xn = np.stack([distort(xn[v], c.dist, c.model) for v, c in enumerate(self.cams)])
         K = self.K
         u = K[:, None, 0, 0:1] * xn[..., 0:1] + K[:, None, 0, 1:2] * xn[..., 1:2] + K[:, None, 0, 2:3]
         v = K[:, None, 1, 1:2] * xn[..., 1:2] + K[:, None, 1, 2:3]
@@ -118,14 +130,8 @@ class PlateResiduals:
         self.box_sigma_px, self.plane, self.plane_sigma_m, self.yaw_sigma = box_sigma_px, plane, plane_sigma_m, yaw_sigma
         self.measured = measured_edges(stack.cams, boxes).ravel()
         if stack.pinhole:
-            # Pixels are h[:2] / h[2] with h = P X + t (P = K R, t = -K R C): one product per
-            # evaluation, and the Jacobian of an edge is a row of P less the edge times P's last
-            # row, over the depth. The fit calls these thousands of times on a handful of views,
-            # so fewer, larger array operations are what makes it fast.
-            self._P = stack.K @ stack.R                                                  # [V, 3, 3]
-            self._PT = self._P.transpose(0, 2, 1).copy()
-            self._t = -np.einsum("vij,vj->vi", self._P, stack.C)[:, None, :]            # [V, 1, 3]
-            self._edge_rows = self._P[:, [0, 1, 0, 1], :]                               # [V, 4, 3]
+            # The Jacobian of an edge is a row of P less the edge times P's last row, over the depth.
+            self._edge_rows = stack.P[:, [0, 1, 0, 1], :]                               # [V, 4, 3]
             self._last = (None, None)
 
     def rms_px(self, p: np.ndarray) -> float:
@@ -150,7 +156,7 @@ class PlateResiduals:
         if self._last[0] == key:
             return self._last[1]
         X, right = self.outline(p)
-        h = X[None] @ self._PT + self._t                                                # [V, N, 3]
+        h = self.stack.homogeneous(X)                                                   # [V, N, 3]
         front = (h[..., 2] > 0).all(axis=1)
         # A view with any point behind it gets no box and no Jacobian rows, so its depths only
         # need to be safe to divide by (no floating-point state to switch on every call).
@@ -191,7 +197,7 @@ class PlateResiduals:
         views = np.arange(len(z))[:, None]
         extreme = np.concatenate([np.argmin(uv, axis=2), np.argmax(uv, axis=2)], axis=1)   # [V, 4] x1 y1 x2 y2
         value = uv[views, np.arange(4)[None] % 2, extreme]                                  # [V, 4] the edges
-        d_world = (self._edge_rows - value[..., None] * self._P[:, None, 2, :]) / z[views, extreme][..., None]
+        d_world = (self._edge_rows - value[..., None] * self.stack.P[:, None, 2, :]) / z[views, extreme][..., None]
         ux, uz = self.unit[extreme, 0], self.unit[extreme, 1]                              # [V, 4]
         rows = np.empty((len(z), 4, len(p)))
         rows[..., :3] = d_world
