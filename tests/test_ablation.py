@@ -33,8 +33,9 @@ def test_rows_train_equal_iterations_on_their_data_and_resume(ci_scene, tmp_path
 
     monkeypatch.setattr(specs_module, "dataset_from_specs", dataset_from_specs)
     monkeypatch.setattr(heldout, "evaluate_on_scenes", evaluate_on_scenes)
+    kept = tmp_path / "kept"
     rows = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],
-                                 progress=False)
+                                 progress=False, results=kept)
     assert [r["row"] for r in rows] == ["Faster", "+SD"]
     assert asked == [(["scenes:ci:0"], 2), (["scenes:ci:0", "sd:8"], 2)]   # 1 iteration x batch 2 per epoch
     assert all(r["iterations"] == 4 for r in rows)
@@ -43,13 +44,22 @@ def test_rows_train_equal_iterations_on_their_data_and_resume(ci_scene, tmp_path
         state = json.loads((tmp_path / ablation.row_folder(r["row"]) / "result.json").read_text())
         assert state["map"] == 0.5 and state["config"] == f"{r['variant']}-r18"
     table = ablation.format_table(rows)
-    assert "| +SD | faster-r18 | yes | 0.500 | 0.400 | 0.600 | - | 0.897 |" in table
+    assert "| +SD | faster-r18 | yes | 0.500 | 0.400 | 0.600 | - | 0.897 | " in table
+    assert all(isinstance(r["train_seconds"], int) for r in rows)
     assert "4 iterations from scratch, learning rate 0.005, 96 px crops" in table
     # A second run finds the rows done and trains nothing.
     asked.clear()
     again = ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, rows=["Faster", "+SD"],
                                   progress=False)
     assert asked == [] and again == rows
+    # The kept scores alone (another run folder, as on another machine) resume the table too.
+    assert sorted(p.name for p in kept.iterdir()) == ["faster.json", "sd.json"]
+    elsewhere = ablation.run_ablation(tmp_path / "elsewhere", "ci:0", "ci:1", 8, tile=96, iterations=4,
+                                      rows=["Faster", "+SD"], progress=False, results=kept)
+    assert asked == [] and elsewhere == rows
+    with pytest.raises(InputError, match=r"kept.sd\.json.*trained with sd_per_class 8"):
+        ablation.run_ablation(tmp_path / "elsewhere2", "ci:0", "ci:1", 16, tile=96, iterations=4, rows=["+SD"],
+                              progress=False, results=kept)
     # Another rate would compare rows trained differently: refused, naming the row's file.
     with pytest.raises(InputError, match=r"faster.result\.json.*trained with lr 0\.005.*0\.01"):
         ablation.run_ablation(tmp_path, "ci:0", "ci:1", 8, tile=96, iterations=4, lr=0.01, rows=["Faster"],
