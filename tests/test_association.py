@@ -120,6 +120,9 @@ def test_classes_are_never_mixed():
     dets, truth = detections_for(cams, signs)
     # Relabel half the boxes: they describe the same place but a different class.
     dets = [Detection(d.photo, d.box, "warning" if i % 2 else d.sign_class, d.score) for i, d in enumerate(dets)]
-    tracks, _ = associate(cams, dets)
-    for t in tracks:
-        assert len({dets[i].sign_class for i in t.detections}) == 1
+    tracks, loose = associate(cams, dets)
+    # One track per class, each holding every box of its class: same place, never one sign.
+    by_class = {dets[t.detections[0]].sign_class: sorted(t.detections) for t in tracks}
+    assert len(tracks) == 2 and loose == []
+    for cls, members in by_class.items():
+        assert members == [i for i, d in enumerate(dets) if d.sign_class == cls]

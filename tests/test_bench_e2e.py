@@ -29,14 +29,14 @@ def test_findable_signs_need_a_clear_box_in_two_photos():
 
 def test_the_benchmark_scores_a_perfect_detector_as_finding_every_sign(ci_scene, tmp_path, capsys):
     ckpt = tmp_path / "truth.pt"
-    save_truth_checkpoint(ci_scene, ckpt)
+    known = save_truth_checkpoint(ci_scene, ckpt)
     out = tmp_path / "e2e.json"
     assert main(["bench", "e2e", "--scene", str(ci_scene), "--checkpoint", str(ckpt), "--python", sys.executable,
                  "--out", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["signs_findable"] == 8 and r["signs_placed"] == 8
     assert r["recall"] == 1.0 and r["precision"] == 1.0
-    assert r["detections"] == 32
+    assert r["detections"] == sum(len(boxes) for boxes in known.values())   # every box it was given
     assert r["centre_error_cm"]["p95"] < 15.0
     assert r["seconds"]["detect"] > 0 and r["seconds"]["locate"] > 0
     assert r["peak_rss_mb"]["detector_worker"] > 50   # the worker ran torch and has been waited for

@@ -22,17 +22,24 @@ def test_every_group_is_within_the_angle_limit():
     rng = np.random.default_rng(0)
     centres = ring(rng.uniform(0, 360, 30), tilt_deg=rng.uniform(35, 90, 30))
     D = view_directions(centres, np.zeros(3))
-    settings = GroupingSettings(max_view_angle_deg=40.0)
-    groups = group_views(D, settings=settings)
+    # Groups of one allowed, so that no lone view is merged past the limit.
+    groups = group_views(D, settings=GroupingSettings(max_view_angle_deg=40.0, min_group_size=1))
     assert sorted(i for g in groups for i in g) == list(range(30))
-    assert all(len(g) >= 2 for g in groups)
+    assert len(groups) > 1
+    for g in groups:
+        assert np.degrees(np.arccos(np.clip(D[g] @ D[g].T, -1.0, 1.0))).max() <= 40.0 + 1e-9
+    # With the paper's two photos per group, every view is still in exactly one group.
+    paired = group_views(D, settings=GroupingSettings(max_view_angle_deg=40.0))
+    assert sorted(i for g in paired for i in g) == list(range(30))
+    assert all(len(g) >= 2 for g in paired)
 
 
 def test_a_lone_view_joins_its_nearest_group():
-    centres = ring([0, 10, 100, 110, 55])  # 55 deg is far from both pairs but nearer nothing alone
+    # Azimuth 35 is beyond the limit from both pairs, but 35 deg of azimuth from the far member
+    # of the first pair and 75 from the second's.
+    centres = ring([0, 10, 100, 110, 35])
     groups = group_views(view_directions(centres, np.zeros(3)), settings=GroupingSettings(max_view_angle_deg=20))
-    assert all(len(g) >= 2 for g in groups)
-    assert sorted(len(g) for g in groups) == [2, 3]
+    assert groups == [[0, 1, 4], [2, 3]]
 
 
 def test_brightness_splits_views_from_one_side():

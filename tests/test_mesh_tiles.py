@@ -107,6 +107,8 @@ def test_tiles_in_another_crs_are_refused_and_the_scene_is_left_alone(scene, tmp
     with pytest.raises(InputError, match=r"metadata.xml: SRS: the tiles are in EPSG:32632 but the scene is in EPSG:25832"):
         import_obj_tiles(folder, scene)
     assert nothing_made() == {"objects": 0, "meshes": 0, "materials": 0, "images": 0, "collections": 0}
+    georef = scene_georeference(scene)
+    assert georef.crs == "EPSG:25832" and georef.origin.tolist() == [500000.0, 5400000.0, 0.0]
 
 
 def test_a_folder_without_metadata_is_named_in_the_error(scene, tmp_path):
@@ -129,6 +131,7 @@ def test_cancelling_between_tiles_leaves_nothing(scene, tmp_path):
     with pytest.raises(InterruptedError):
         import_obj_tiles(folder, scene, lambda done, total, name: done < 1)
     assert nothing_made() == {"objects": 0, "meshes": 0, "materials": 0, "images": 0, "collections": 0}
+    assert scene_georeference(scene) is None
 
 
 def test_ci_scene_mesh_matches_the_obj_vertices(scene, ci_scene):

@@ -135,6 +135,13 @@ def test_fisheye_sensor_is_opencv_equidistant(tmp_path, rig):
     cam = metashape.read(f).cameras[0]
     assert cam.model == "fisheye"
     np.testing.assert_array_equal(cam.dist, [-0.081, 0.0123, -0.0017, 0.0])
+    # ... and it projects as OpenCV's fisheye model with those coefficients does.
+    import cv2
+
+    X = rig.tie_points.xyz[rig.tie_points.point[rig.tie_points.camera == 0]]
+    rvec, _ = cv2.Rodrigues(cam.R)
+    uv, _ = cv2.fisheye.projectPoints(X[:, None, :], rvec, -cam.R @ cam.C, cam.K, cam.dist)
+    np.testing.assert_allclose(cam.project(X), uv[:, 0], atol=1e-6)
 
 
 def enu_to_geocentric(lat_deg, lon_deg):

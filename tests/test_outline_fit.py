@@ -99,6 +99,12 @@ def test_a_fisheye_camera_with_zero_coefficients_still_bends_rays():
     assert not stack.pinhole
     X = CENTRE + np.array([[0.0, 0.0, 0.0], [6.0, 4.0, 3.0]])
     np.testing.assert_allclose(stack.project(X)[0], cam.project(X), atol=1e-9)
+    # The equidistant lens maps the angle off the axis, theta, to f theta (a pinhole: f tan theta).
+    x_cam = cam.R @ (X[1] - C)
+    theta = np.arctan(np.hypot(x_cam[0], x_cam[1]) / x_cam[2])
+    got = stack.project(X)[0, 1] - K[:2, 2]
+    assert np.hypot(*got) == pytest.approx(900.0 * theta, abs=1e-6)
+    assert np.hypot(*got) < 900.0 * np.tan(theta) - 1.0
 
 
 def test_pinhole_box_residuals_equal_the_general_projection_even_behind_a_camera():

@@ -63,5 +63,9 @@ def test_the_papers_plane_cannot_stand_vertical():
     P, normal = plate_points(20.0, noise=0.002)
     paper = fit_plane_paper(P, P.mean(0) + 50 * normal)
     ours = fit_vertical_plane(P, P.mean(0) + 50 * normal)
-    assert abs(paper.normal[2]) > 0.0
+    # z = ax + by + c has the normal (a, b, -1): on a vertical plate with 2 mm of noise it
+    # leans degrees off vertical and misses the points by several times their noise.
+    assert abs(paper.normal[2]) > np.sin(np.radians(1.0))
+    assert paper.rms_m > 3 * ours.rms_m
+    assert ours.normal[2] == 0.0 and angle_deg(ours.normal, normal) < 0.2
     assert angle_deg(ours.normal, normal) < angle_deg(paper.normal, normal)

@@ -135,14 +135,14 @@ def test_class_deficits_bring_every_class_to_the_target():
     assert max(len(t) for t in tiles) == 4 and min(len(t) for t in tiles) >= 1
 
 
-def test_synthesis_balances_the_ci_scene_and_writes_coco(ci_scene, tmp_path, capsys):
+def test_synthesis_balances_the_ci_scene_and_writes_coco(ci_scene, ci_sign_counts, tmp_path, capsys):
     out = tmp_path / "sd"
     code = synthesis.main(["--scenes", str(ci_scene), "--out", str(out), "--per-class", "20", "--quiet",
                            "--sprites-per-class", "2", "--sprite-px", "64", "--sprite-samples", "4",
                            "--size-px", "14", "30"])
     assert code == 0
     report = json.loads((out / "balance.json").read_text())
-    before = {"warning": 9, "prohibitory": 9, "mandatory": 14}
+    before = ci_sign_counts
     for c in SIGN_CLASSES:
         row = report["classes"][c]
         assert (row["signs_before"], row["signs_synthesised"], row["signs_after"]) == (before[c], 20 - before[c], 20)
@@ -152,7 +152,7 @@ def test_synthesis_balances_the_ci_scene_and_writes_coco(ci_scene, tmp_path, cap
     # The output reads back as COCO in our convention, boxes inside the tiles, each class 20 - existing.
     gt, images = read_coco_ground_truth(out / "coco.json")
     counts = {c: sum(b["class"] == c for boxes in gt.values() for b in boxes) for c in SIGN_CLASSES}
-    assert counts == {"warning": 11, "prohibitory": 11, "mandatory": 6}
+    assert counts == {c: 20 - before[c] for c in SIGN_CLASSES}
     assert len(images) == report["images_synthesised"] and all((out / f).is_file() for f in images)
     tile = cv2.imread(str(out / next(iter(images))))
     assert tile.shape == (384, 512, 3)

@@ -43,7 +43,7 @@ def _write_user_coco(folder: Path, bbox, size=(64, 48), description="exported by
 # -- data sets ---------------------------------------------------------------------------------------
 
 @pytest.mark.slow  # the ci scene (rendered once, cached)
-def test_scene_tile_boxes_reach_torchvision_as_coco_boxes_plus_half_pixel(ci_scene, ci_tiles):
+def test_scene_tile_boxes_reach_torchvision_as_coco_boxes_plus_half_pixel(ci_scene, ci_tiles, ci_sign_counts):
     coco = json.loads(scene_coco(ci_scene).read_text())
     by_image = {im["id"]: [] for im in coco["images"]}
     for a in coco["annotations"]:
@@ -62,7 +62,7 @@ def test_scene_tile_boxes_reach_torchvision_as_coco_boxes_plus_half_pixel(ci_sce
     # RGB order: the first image's pixels are the JPEG's BGR reversed.
     bgr = cv2.imread(str(ci_scene / coco["images"][0]["file_name"]))
     np.testing.assert_allclose(ci_tiles[0][0].permute(1, 2, 0).numpy() * 255, bgr[..., ::-1], atol=1e-3)
-    assert ci_tiles.sign_counts() == {"warning": 9, "prohibitory": 9, "mandatory": 14}
+    assert ci_tiles.sign_counts() == ci_sign_counts
 
 
 def test_user_coco_in_corner_convention_lands_on_torchvision_boxes(tmp_path):
@@ -269,12 +269,12 @@ def test_training_data_from_specs_mixes_scenes_and_user_coco(ci_scene, tmp_path)
 
 
 @pytest.mark.slow  # the ci scene (rendered once, cached)
-def test_sd_spec_synthesises_the_deficit_beside_the_scenes(ci_scene):
+def test_sd_spec_synthesises_the_deficit_beside_the_scenes(ci_scene, ci_sign_counts):
     tiny = SynthesisSettings(sprites_per_class=2, sprite_px=64, sprite_samples=4, size_px=(14.0, 30.0))
     data = dataset_from_specs(["scenes:ci:0", "sd:20@2"], train=False, synthesis=tiny, progress=False)
     scenes, synthetic = data.sources
-    assert scenes.sign_counts() == {"warning": 9, "prohibitory": 9, "mandatory": 14}
-    assert synthetic.sign_counts() == {"warning": 11, "prohibitory": 11, "mandatory": 6}
+    assert scenes.sign_counts() == ci_sign_counts
+    assert synthetic.sign_counts() == {c: 20 - n for c, n in ci_sign_counts.items()}
     assert data.weights.tolist() == pytest.approx([1 / 3, 2 / 3])
     # The synthesis output is cached: sd:DIR reads the same tiles.
     folder = synthetic.images[0].file.parents[1]

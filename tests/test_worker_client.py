@@ -58,9 +58,15 @@ def test_hello_then_detections_arrive_by_polling_without_blocking(workers, files
     w = workers["main"]
     assert w.hello()["protocol"] == 1 and w.hello()["model"]["builder"] == COLOUR
     request = w.detect([files / "street.png"], SMALL)
-    t0 = time.perf_counter()
-    request.poll()
-    assert time.perf_counter() - t0 < 0.05      # never waits when nothing has come yet
+    # A poll without a timeout only takes what has already come: it never blocks on the worker.
+    lines, gets = w._lines, []
+    real_get = lines.get
+    lines.get = lambda *args, **kwargs: gets.append((args, kwargs)) or real_get(*args, **kwargs)
+    try:
+        assert isinstance(request.poll(), list)
+    finally:
+        del lines.get
+    assert gets and all(kwargs == {"block": False} or args[:1] == (False,) for args, kwargs in gets)
     events = drain(request)
     assert [e["type"] for e in events] == ["progress", "progress", "progress", "result", "done"]
     assert [e["done"] for e in events[:3]] == [0, 4, 6]
@@ -76,7 +82,7 @@ def test_cancel_ends_a_request_and_the_worker_takes_the_next(workers, files):
     request.cancel()
     events += drain(request)
     assert events[-1] == {"type": "cancelled", "id": request.id}
-    assert max(e["done"] for e in events if e["type"] == "progress") < 400
+    assert "result" not in {e["type"] for e in events}
     assert [e["type"] for e in drain(w.detect([files / "street.png"], SMALL))][-2:] == ["result", "done"]
 
 
