@@ -73,7 +73,7 @@ def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: i
                                           "sd_per_class": sd_per_class if with_sd else 0,
                                           "config": f"{variant}-r{depth}"})
             if kept is not None and not kept.is_file():
-                _keep(kept, row)
+                _write_row(kept, row)
             results_rows.append(row)
             continue
         specs = [f"scenes:{train_scenes}"] + ([f"sd:{sd_per_class}"] if with_sd else [])
@@ -93,15 +93,15 @@ def run_ablation(out: Path, train_scenes: str, test_scenes: str, sd_per_class: i
                "iterations": per_epoch * EPOCHS, "train_scenes": train_scenes, "test_scenes": test_scenes,
                "sd_per_class": sd_per_class if with_sd else 0, "tile": tile, "lr": lr,
                "train_seconds": round(train_seconds), "threads": threads, "checkpoint": str(model)}
-        write_text_atomic(done, json.dumps(row, indent=1))
-        if kept is not None:
-            _keep(kept, row)
+        for path in [done] + ([kept] if kept is not None else []):
+            _write_row(path, row)
         results_rows.append(row)
     return results_rows
 
 
-def _keep(path: Path, row: dict) -> None:
-    """A row's scores in the results folder; the checkpoint stays in the run folder it names."""
+def _write_row(path: Path, row: dict) -> None:
+    """A row's scores, in its run folder or the results folder (the checkpoint stays in the run
+    folder it names)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(row, indent=1) + "\n")
 
