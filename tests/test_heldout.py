@@ -8,6 +8,7 @@ import pytest
 
 from tests import toy_detector
 from training import heldout
+from training.bench.scoring import clearly_visible
 from training.checkpoint import save_detector
 
 
@@ -73,13 +74,12 @@ def test_a_detector_that_finds_the_truth_scores_its_recall_on_the_held_out_scene
         assert result["coco_ap50"] == pytest.approx(expected)
     else:
         # Half the boxes found, all correct: each class's AP is its recall over the boxes that
-        # count (half visible, 8 px across), counted here from the scene's truth.
+        # count (the scoring rule: half visible, 8 px across), counted here from the scene's truth.
         truth = json.loads((ci_scene / "ground_truth.json").read_text())
         counted = [b for p in truth["photos"] for b in p["boxes"]]
         n_gt, tp = {}, {}
         for k, b in enumerate(counted):
-            x1, y1, x2, y2 = b["box"]
-            if b["visible_fraction"] >= 0.5 and min(x2 - x1, y2 - y1) >= 8.0:
+            if clearly_visible(b):
                 n_gt[b["class"]] = n_gt.get(b["class"], 0) + 1
                 tp[b["class"]] = tp.get(b["class"], 0) + (k % 2 == 0)
         assert {cls: c["n_gt"] for cls, c in result["classes"].items() if c["n_gt"]} == n_gt
