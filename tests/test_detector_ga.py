@@ -265,3 +265,25 @@ def test_faster_rcnn_with_guided_anchoring_trains_a_step_and_detects():
 def _rpn_inputs(model, images):
     batch, _ = model.transform(images)
     return batch, model.backbone(batch.tensors)
+
+
+def test_when_nearly_every_cell_is_located_the_adaption_runs_densely_and_still_zeroes_the_rest():
+    from training.detector.ga_rpn import DENSE_SHARE
+
+    torch.manual_seed(0)
+    head = GuidedAnchorRPN(in_channels=16, feat_channels=16).eval().head
+    x = torch.randn(2, 16, 12, 12)
+    shape = torch.randn(2, 2, 12, 12) * 0.3
+    loc = torch.full((2, 1, 12, 12), math.log(0.5 / 0.5))
+    loc[0, 0, :2, :3] = -10.0           # 6 of 144 cells not located: above DENSE_SHARE located
+    loc[1, 0, 3:, :] = -10.0            # 36 of 144 located: the cell-by-cell path
+    assert (138 / 144) > DENSE_SHARE > (36 / 144)
+    with torch.no_grad():
+        obj, deltas = head._where_located(x, shape, loc, 0.01)
+        adapted = head.adaption(x, shape)
+        dense_obj, dense_deltas = head.conv_cls(adapted), head.conv_reg(adapted)
+    kept = torch.sigmoid(loc) > 0.01
+    torch.testing.assert_close(obj[kept], dense_obj[kept], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(deltas[kept.expand_as(deltas)], dense_deltas[kept.expand_as(deltas)],
+                               rtol=1e-5, atol=1e-5)
+    assert not obj[~kept].any() and not deltas[~kept.expand_as(deltas)].any()

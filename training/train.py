@@ -103,7 +103,7 @@ def train(settings: TrainSettings, dataset, out_dir, progress: bool = True, resu
 
     from .checkpoint import save_detector
     from .data.datasets import collate_detection
-    from .detector.model import build_detector
+    from .detector.model import VARIANTS, build_detector
 
     if len(dataset) == 0:
         raise InputError(None, "--data", "the training data holds no images")
@@ -190,7 +190,14 @@ def train(settings: TrainSettings, dataset, out_dir, progress: bool = True, resu
     save_state(epoch, iteration)
     bar.close()
     final = out / "model.pt"
-    save_detector(final, model, "training.detector.model:build_detector", kwargs, half=settings.half_checkpoint,
+    saved = dict(kwargs)
+    if VARIANTS[kwargs["variant"]]["guided_anchoring"]:
+        from .detector.location_threshold import choose_location_threshold
+
+        saved["location_threshold"] = choose_location_threshold(model, dataset, device)
+        if progress:
+            tqdm.write(f"guided anchors' location threshold: {saved['location_threshold']:.4f} (from the training signs)")
+    save_detector(final, model, "training.detector.model:build_detector", saved, half=settings.half_checkpoint,
                   int8_min_weights=settings.int8_min_weights)
     return final
 

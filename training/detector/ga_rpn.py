@@ -29,6 +29,11 @@ from torchvision.ops import batched_nms, box_iou, clip_boxes_to_image, remove_sm
 from .deform_conv import DeformConv3x3, deform_conv3x3_at
 from .ga_losses import bounded_iou_loss, sigmoid_focal_loss
 
+# Above this share of a map's cells passing the location filter, the feature adaption runs on
+# the whole map (measured on a 256-channel 128 x 128 map: all cells gathered one by one took
+# 1.3x the dense convolution).
+DENSE_SHARE = 0.75
+
 
 def located(loc_logits: Tensor, threshold: float) -> Tensor:
     """The cells that get a guided anchor: location probability above ``threshold`` (bool, the
@@ -106,13 +111,25 @@ class GuidedAnchorHead(nn.Module):
             shape.append(shape_level)
         return loc, shape, objectness, deltas
 
+    def location_logits(self, features: list[Tensor]) -> list[Tensor]:
+        """Only the location branch, per level [N, 1, H, W]: what choosing its threshold needs."""
+        return [self.conv_loc(F.relu(self.conv(feature))) for feature in features]
+
     def _where_located(self, x: Tensor, shape: Tensor, loc: Tensor, threshold: float) -> tuple[Tensor, Tensor]:
         n, channels, h, w = x.shape
         objectness = x.new_zeros(n, 1, h, w)
         deltas = x.new_zeros(n, 4, h, w)
         for i in range(n):
-            cells = torch.where(located(loc[i, 0], threshold).reshape(-1))[0]
+            keep = located(loc[i, 0], threshold)
+            cells = torch.where(keep.reshape(-1))[0]
             if cells.numel() == 0:
+                continue
+            if cells.numel() > DENSE_SHARE * h * w:
+                # Gathering cell by cell costs more than the whole map's convolution once
+                # nearly every cell passes (an under-trained location branch).
+                adapted = self.adaption(x[i:i + 1], shape[i:i + 1])
+                objectness[i] = torch.where(keep, self.conv_cls(adapted)[0], 0.0)
+                deltas[i] = torch.where(keep, self.conv_reg(adapted)[0], 0.0)
                 continue
             adapted = self.adaption.at(x[i], shape[i], cells)   # [C, P]
             objectness[i].view(1, -1)[:, cells] = self.conv_cls.weight.view(1, channels) @ adapted + \
@@ -353,6 +370,21 @@ class GuidedAnchorRPN(nn.Module):
                 guided, objectness_logits, box_deltas, kept, gt_boxes
             )
         return boxes, losses
+
+    @torch.no_grad()
+    def sign_location_scores(self, features: list[Tensor], gt_boxes: list[Tensor]) -> Tensor:
+        """Per ground-truth box (images in turn), the highest location probability in its central
+        ``center_ratio`` region on its own level: the cells that must pass the location filter
+        for the box to get a guided anchor of the right scale. [G] (empty without boxes)."""
+        probabilities = [torch.sigmoid(level[:, 0]) for level in self.head.location_logits(features)]
+        grid_sizes = [tuple(p.shape[-2:]) for p in probabilities]
+        scores = []
+        for i, boxes in enumerate(gt_boxes):
+            for box, level in zip(boxes, assigned_levels(boxes, self.strides, self.octave_base_scale).tolist()):
+                region = _region_cells(box[None], self.center_ratio, grid_sizes[level], self.strides[level])
+                if region.any():   # a box whose centre lies off the map owns no cell there
+                    scores.append(probabilities[level][i][region].max())
+        return torch.stack(scores) if scores else probabilities[0].new_zeros(0)
 
     def _shaped(self, squares: Tensor, shape_deltas: Tensor, num_images: int) -> Tensor:
         """Squares [P, 4] resized by shape deltas [N * P, 2] (row-major images) -> [N * P, 4]."""

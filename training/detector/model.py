@@ -45,11 +45,13 @@ RCNN_BATCH = 256
 @detector_builder
 def build_detector(variant: str = "bl_ga", depth: int = 18, norm: str = "gn", tile: int = 1024,
                    num_classes: int = len(SIGN_CLASSES) + 1, imagenet_state_dict: str | None = None,
-                   trainable_layers: int = 5):
+                   trainable_layers: int = 5, location_threshold: float | None = None):
     """A Faster R-CNN of ``variant`` (see the module table) on a ResNet-``depth``-FPN.
 
     ``norm="gn"`` (GroupNorm) trains from scratch, which is all this machine can do;
     ``imagenet_state_dict`` loads a local ImageNet ResNet into the body first.
+    ``location_threshold``: the guided anchors' location filter (the paper's 0.01 when None;
+    training chooses one from its signs, see :mod:`.location_threshold`).
     """
     from torchvision.models.detection import FasterRCNN
     from torchvision.models.detection.anchor_utils import AnchorGenerator
@@ -62,6 +64,8 @@ def build_detector(variant: str = "bl_ga", depth: int = 18, norm: str = "gn", ti
     if depth not in DEPTHS:
         raise ValueError(f"ResNet depth must be one of {DEPTHS}, got {depth!r}")
     switches = VARIANTS[variant]
+    if location_threshold is not None and not switches["guided_anchoring"]:
+        raise ValueError(f"variant {variant!r} has dense anchors: a location threshold belongs to guided anchoring")
     backbone = resnet_fpn_backbone(depth, norm=norm, trainable_layers=trainable_layers,
                                    imagenet_state_dict=imagenet_state_dict, balanced=switches["balanced"])
     anchors = AnchorGenerator(DENSE_ANCHOR_SIZES, (ASPECT_RATIOS,) * len(DENSE_ANCHOR_SIZES))
@@ -76,7 +80,8 @@ def build_detector(variant: str = "bl_ga", depth: int = 18, norm: str = "gn", ti
     if switches["guided_anchoring"]:
         from .ga_rpn import with_guided_anchoring
 
-        model = with_guided_anchoring(model)
+        settings = {} if location_threshold is None else {"loc_filter_thr": float(location_threshold)}
+        model = with_guided_anchoring(model, **settings)
     return model
 
 
