@@ -22,11 +22,11 @@ def _logit(p):
     return math.log(p / (1 - p))
 
 
-def test_the_threshold_keeps_99_percent_of_the_signs_with_a_margin_and_never_drops_below_the_papers():
+def test_the_threshold_keeps_95_percent_of_the_signs_with_a_margin_and_never_drops_below_the_papers():
     scores = 0.2 + 0.8 * np.arange(100) / 99          # evenly 0.2 .. 1.0
-    # numpy's 1 % quantile of 100 values: 0.99 of the way from the first to the second,
-    # 0.2 + 0.99 * 0.8 / 99 = 0.208; half of it.
-    assert threshold_from_scores(scores) == pytest.approx(0.104)
+    # numpy's 5 % quantile of 100 values sits at position 0.05 * 99 = 4.95:
+    # 0.2 + 4.95 * 0.8 / 99 = 0.24; half of it.
+    assert threshold_from_scores(scores) == pytest.approx(0.12)
     assert threshold_from_scores(scores, keep=0.5, margin=1.0) == pytest.approx(0.6)
     assert threshold_from_scores(np.full(50, 0.015)) == PAPER_THRESHOLD   # 0.0075 would pass the background
     assert threshold_from_scores([]) == PAPER_THRESHOLD

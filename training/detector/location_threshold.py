@@ -7,12 +7,14 @@ and sparse signs, holds the background near 0.02-0.04 (the focal loss barely pus
 that are already unlikely, and the few positive cells pull the shared bias up): at 0.01
 nearly every cell passes, the filter filters nothing and the deformable adaption runs on the
 whole map. Measured on the ablation's ``bl_ga`` row (600 iterations): 98 % of background cells
-above 0.01, 1 % above 0.1, while 99 % of the training signs still had a centre cell above 0.2.
+above 0.01, 1 % above 0.1, while 95 % of the training signs had a centre cell above 0.3.
 
 So the threshold is read from the trained model itself: over a sample of the training data,
 each sign's best location probability in its central region on its own FPN level
 (:meth:`GuidedAnchorRPN.sign_location_scores`); the threshold keeps :data:`KEEP` of them with
-a :data:`MARGIN` for signs the model has not seen, and is never below the paper's value.
+a :data:`MARGIN` for signs the model has not seen, and is never below the paper's value. The
+share is 95 % and not 99 %: the last per cent is two or three signs of a few hundred, and
+where it lay moved between 0.06 and 0.21 from one sample of the training data to another.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 PAPER_THRESHOLD = 0.01
-KEEP = 0.99          # share of the training signs whose centre cell must pass
+KEEP = 0.95          # share of the training signs whose centre cell must pass
 MARGIN = 0.5         # the threshold is this times the probability at that share
 SAMPLE_ITEMS = 200   # training items scored (evenly spread over the data)
 
