@@ -438,7 +438,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"photo against a {SMALL_PHOTO[0]}x{SMALL_PHOTO[1]} one (minutes)")
     parser.add_argument("--weights", action="append", default=[], metavar="VARIANT=CKPT",
                         help="time VARIANT with the trained weights of CKPT instead of random ones "
-                             "(repeatable; e.g. bl_ga=runs/ablation/bl_ga/final.pt)")
+                             "(repeatable; e.g. bl_ga=runs/ablation/bl_ga/model.pt)")
     parser.add_argument("--tiles-from", default=None, metavar="PHOTOS",
                         help="cut the timed tiles from the photos in this folder instead of noise")
     parser.add_argument("--tiles", type=int, default=8, help="how many tiles to cut with --tiles-from (default 8)")
