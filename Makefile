@@ -69,7 +69,7 @@ lock:
 	rm -rf /tmp/roadsign-lock-venv
 	$(PYTHON) -m venv /tmp/roadsign-lock-venv
 	/tmp/roadsign-lock-venv/bin/pip install --quiet bpy==5.0.1 opencv-contrib-python-headless==4.11.0.86 \
-		scipy pyproj torch==2.14.1 torchvision==0.29.1 pycocotools tqdm pytest
+		scipy pyproj torch==2.14.1 torchvision==0.29.1 pycocotools tqdm pytest ray==2.61.0
 	{ echo "# Exact versions known to work together (Python 3.11, linux x86-64). Regenerate with \`make lock\`."; \
 	  /tmp/roadsign-lock-venv/bin/pip freeze; } > requirements.lock
 

@@ -57,11 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--append-templates", action="store_true",
                         help="copy the sign templates into OUT.blend instead of linking them, so that it opens "
                              "without the extension (render farms)")
-    parser.add_argument("--resume", action="store_true",
-                        help="reuse the detections kept from earlier runs (same photos, weights and detector "
-                             "settings): only photos without them are detected")
-    parser.add_argument("--detections-dir", metavar="DIR",
-                        help="where each photo's detections are kept (default: the user's cache folder)")
+    from .core import detection_store
+
+    detection_store.add_arguments(parser)
+    from . import ray_cluster
+
+    ray_cluster.add_arguments(parser, "detect", detects=True)
     parser.add_argument("--max-unreadable", type=float, default=0.1, metavar="SHARE",
                         help="photos that cannot be read are skipped; the run fails past this share (default 0.1)")
     parser.add_argument("--area", metavar="X_MIN,Y_MIN,X_MAX,Y_MAX", type=_area,
@@ -186,7 +187,8 @@ def _embed(args, out: Path, inventory_path: Path, summary: dict):
         job = EmbedJob(args.images, args.cameras, python, checkpoint, args.tiles, settings,
                        scene_georef=scene_georef, block=args.block, area=args.area,
                        scene_ground=scene_ground(scene),
-                       store_dir=args.detections_dir or detections_folder(), reuse=args.resume)
+                       store_dir=args.detections_dir or detections_folder(), reuse=args.resume,
+                       ray=args.ray, ray_threads=args.ray_threads)
         shown = [None]
 
         def progress(fraction, message):
@@ -200,7 +202,8 @@ def _embed(args, out: Path, inventory_path: Path, summary: dict):
             inventory = job.run(progress)
         finally:
             summary.update(photos=job.counts, unreadable=job.unreadable, seconds=dict(job.seconds),
-                           detections_dir=os.fspath(job.store_dir) if job.store_dir else None)
+                           detections_dir=os.fspath(job.store_dir) if job.store_dir else None,
+                           cluster=job.cluster)
         notes = job.notes
     if scene_georef is not None and not scene_georef.same_frame(inventory.georef):
         # Written in the city file's own frame, the inventory lines up with the tiles in any GIS.

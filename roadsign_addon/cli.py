@@ -58,10 +58,21 @@ def _locate(args) -> int:
         bar.refresh()
         return True
 
-    if args.cells:
-        from .core.ground_cells import locate_by_cells
+    if args.cells is not None and not args.cells > 0:
+        raise InputError(None, "--cells", f"{args.cells}: expected a cell side in metres, more than 0")
+    if args.cells or args.ray:
+        from .core.ground_cells import DEFAULT_CELL_M, locate_by_cells
 
-        inventory = locate_by_cells(poses, args.images, detections, settings, args.cells, progress=progress)
+        locate_cells = None
+        if args.ray:
+            from .cell_tasks import locate_cells_on_ray
+            from .ray_cluster import connect
+
+            cluster = connect(args.ray)
+            print(f"locating on the Ray cluster at {cluster.address} ({cluster.cpus} CPUs)", file=sys.stderr)
+            locate_cells = locate_cells_on_ray
+        inventory = locate_by_cells(poses, args.images, detections, settings, args.cells or DEFAULT_CELL_M,
+                                    locate_cells=locate_cells, progress=progress)
     else:
         inventory = locate_signs(poses, args.images, detections, settings, progress)
     for bar in bars.values():
@@ -90,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--block", metavar="INDEX|NAME", help=BLOCK_HELP)
     p.set_defaults(func=_cameras)
 
+    from .core.ground_cells import DEFAULT_CELL_M
+
     p = sub.add_parser("locate", help="2D detections -> 3D sign inventory (INV.json)")
     p.add_argument("--cameras", required=True, metavar="PATH", help="pose file, any supported format")
     p.add_argument("--images", required=True, metavar="DIR", help="the photos folder")
@@ -103,7 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's plain method (ratio test only, box centre of the points, z = ax + by + c)")
     p.add_argument("--cells", type=float, metavar="SIDE_M",
                    help="locate square ground cells of this side one at a time (a city's photos split by space; "
-                        "the same inventory)")
+                        f"the same inventory; with --ray, cells of {DEFAULT_CELL_M:.0f} m unless given)")
+    from . import ray_cluster
+    ray_cluster.add_arguments(p, "locate the ground cells as tasks;")
     from . import batch
     batch.add_style_argument(p)
     p.set_defaults(func=_locate)
@@ -141,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("detector", "detector_speed", "tiles per second of each detector variant against the stock model"),
             ("ground", "ground", "the ground under signs over 1,000 OBJ tiles: read where asked against all at once"),
             ("e2e", "e2e", "Detect & Embed with the real detector on a synthetic scene, against its truth"),
+            ("scale", "scale", "detection by one process against a local Ray cluster of 1 and 2 workers: photos "
+                               "per second, peak memory per worker, Ray's overhead per photo"),
             ("replace", "replace", "the cut under placed signs: share of the melted signs removed, of other faces "
                                    "removed, render and city-scale cost of the modifier"),
             ("generalise", "generalisation", "detectors on a held-out city in every sign style: AP with "

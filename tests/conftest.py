@@ -58,6 +58,9 @@ def _kept_detections_of_the_test(_kept_detections_of_the_session, tmp_path, monk
 
 
 def _keep_detections_in(patch, folder) -> None:
+    from roadsign_addon.core import detection_store
+
+    patch.setattr(detection_store, "default_folder", lambda: folder)
     try:
         from roadsign_addon.blender import detect_embed
     except ImportError:   # no bpy: nothing runs Detect & Embed

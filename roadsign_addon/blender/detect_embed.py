@@ -113,14 +113,14 @@ def job_from_settings(settings, python: str, checkpoint: str, scene_georef=None,
 def detections_folder():
     """Where Detect & Embed keeps each photo's detections (``core.detection_store``): the
     extension's user folder when installed, the user's cache folder in a checkout."""
-    from ..core.files import cache_dir
+    from ..core.detection_store import default_folder
 
     try:
         from .preferences import ADDON_PACKAGE
 
         return bpy.utils.extension_path_user(ADDON_PACKAGE, path="detections", create=True)
     except (ValueError, AttributeError, TypeError, OSError):
-        return str(cache_dir("detections"))
+        return str(default_folder())
 
 
 def embed(scene, job, report) -> None:
@@ -152,6 +152,11 @@ def job_for_scene(context, python: str = "", checkpoint: str = ""):
         job.only_photos = selected_photo_names(context)
     if settings.area is not None:
         job.area = area_of(settings.area, job.scene_georef)
+    from .preferences import addon_preferences
+
+    prefs = addon_preferences(context)
+    if prefs is not None and prefs.ray_cluster.strip():
+        job.ray, job.ray_threads = prefs.ray_cluster.strip(), prefs.ray_threads
     return job
 
 

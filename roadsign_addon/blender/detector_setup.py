@@ -222,7 +222,7 @@ class ROADSIGN_OT_setup_detector(TimerOperator, bpy.types.Operator):
         wheels = bpy.path.abspath(prefs.wheel_folder) if prefs and prefs.wheel_folder else None
         choice = SetupChoice(detector_home(), base, prefs.setup_device.lower() if prefs else "cpu", wheels,
                              bundled_wheels(), online=bpy.app.online_access, extension_version=extension_version(),
-                             weights=weights_source(PACKAGE_DIR))
+                             weights=weights_source(PACKAGE_DIR), cluster=bool(prefs and prefs.ray_cluster.strip()))
         setup = EnvSetup(choice)
         setup.start()
         return setup

@@ -2,7 +2,9 @@
 and weights that override it."""
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import EnumProperty, IntProperty, StringProperty
+
+from ..ray_cluster import ACTOR_THREADS
 
 # Blender keys add-on preferences by the add-on's package: the top package (``roadsign_addon``
 # in a checkout, ``bl_ext.<repo>.roadsign`` installed), not this ``.blender`` subpackage.
@@ -44,6 +46,20 @@ class RoadSignPreferences(bpy.types.AddonPreferences):
         subtype='FILE_PATH',
     )
 
+    ray_cluster: StringProperty(
+        name="Ray Cluster",
+        description="Detect on a Ray cluster: its head node's HOST:PORT (or ray://HOST:PORT), auto (RAY_ADDRESS, "
+                    "else the cluster last started on this computer) or local (every GPU and core of this "
+                    "computer). The nodes read the photos from the same path; the detector Python needs ray. "
+                    "Empty: detect in one process here",
+    )
+    ray_threads: IntProperty(
+        name="Threads per Actor",
+        description="CPU threads of each detector on cluster nodes without a GPU (a node of 16 cores runs "
+                    "16 / this many detectors)",
+        default=ACTOR_THREADS, min=1, max=256,
+    )
+
     def draw(self, context):
         from .detector_setup import draw_detector_settings
 
@@ -54,6 +70,13 @@ class RoadSignPreferences(bpy.types.AddonPreferences):
         column.label(text="Overrides")
         column.prop(self, "detector_python")
         column.prop(self, "checkpoint")
+        column = layout.column()
+        column.use_property_split = True
+        column.label(text="City Scale")
+        column.prop(self, "ray_cluster")
+        row = column.row()
+        row.enabled = bool(self.ray_cluster.strip())
+        row.prop(self, "ray_threads")
 
 
 def addon_preferences(context) -> RoadSignPreferences | None:

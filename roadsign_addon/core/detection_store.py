@@ -20,11 +20,33 @@ import os
 from pathlib import Path
 
 from .errors import InputError
-from .files import read_json, write_text_atomic
+from .files import cache_dir, read_json, write_text_atomic
 
 # Photos are hashed in blocks of this size (a 42 MP JPEG is ~20 MB).
 HASH_BLOCK = 1 << 20
 KEY_CHARS = 32
+
+
+def default_folder() -> Path:
+    """Where detections are kept when no folder is chosen: the user's cache (an installed add-on
+    keeps its own in the extension's user folder)."""
+    return cache_dir("detections")
+
+
+def add_arguments(parser) -> None:
+    """``--resume`` and ``--detections-dir``, for the commands that detect."""
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the detections kept from earlier runs (same photos, weights and detector "
+                             "settings): only photos without them are detected")
+    parser.add_argument("--detections-dir", metavar="DIR",
+                        help="where each photo's detections are kept as it is answered (default: the user's "
+                             "cache folder)")
+
+
+def detection_options(tile: int, overlap: int, score_threshold: float) -> dict:
+    """The detector settings that decide a photo's detections, as the store keys them (the batch
+    size does not change them)."""
+    return {"tile": int(tile), "overlap": int(overlap), "score_threshold": float(score_threshold)}
 
 
 def file_key(path: str | os.PathLike) -> str:

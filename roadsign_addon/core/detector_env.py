@@ -46,6 +46,8 @@ TORCH_REQUIREMENTS = ("torch==2.14.1", "torchvision==0.29.1")
 NUMPY_REQUIREMENT = "numpy==1.26.4"
 OPENCV_REQUIREMENT = "opencv-contrib-python-headless==4.11.0.86"
 REQUIREMENTS = (*TORCH_REQUIREMENTS, NUMPY_REQUIREMENT, OPENCV_REQUIREMENT)
+# For a detector that drives a Ray cluster (the cluster's nodes want the same release).
+RAY_REQUIREMENT = "ray==2.61.0"
 MIN_PYTHON = (3, 11)
 DEVICES = ("cpu", "cuda")
 # PyTorch's own index of CPU-only builds: on Linux and Windows a tenth of the CUDA build's size.
@@ -129,7 +131,7 @@ def env_status(home: str | os.PathLike) -> EnvStatus:
     stamp = read_stamp(env)
     if stamp is None or not python.is_file():
         return EnvStatus("broken", f"the detector environment {env} is incomplete or damaged; {SETUP_HINT} again")
-    if list(stamp.get("requirements", [])) != list(REQUIREMENTS):
+    if [r for r in stamp.get("requirements", []) if r != RAY_REQUIREMENT] != list(REQUIREMENTS):
         made_by = stamp.get("extension_version", "an older version")
         return EnvStatus("outdated", f"the detector environment was set up by Road Signs {made_by} for "
                                      f"{', '.join(stamp.get('requirements', [])) or 'other packages'}; this "
@@ -196,6 +198,11 @@ class SetupChoice:
     # Where the default weights come from when the extension was built without them
     # (``core.default_weights.weights_source``); None when they ride inside.
     weights: dict | None = None
+    cluster: bool = False            # also Ray, for a detector that drives a cluster
+
+    @property
+    def requirements(self) -> tuple[str, ...]:
+        return (*REQUIREMENTS, RAY_REQUIREMENT) if self.cluster else REQUIREMENTS
 
 
 def check_choice(choice: SetupChoice) -> None:
@@ -214,7 +221,7 @@ def check_choice(choice: SetupChoice) -> None:
         if not folder.is_dir():
             raise SetupError(folder, None, "the wheel folder does not exist")
         names = _wheel_names(folder) + (_wheel_names(Path(choice.extra_wheels)) if choice.extra_wheels else [])
-        for requirement in REQUIREMENTS:
+        for requirement in choice.requirements:
             name, _, pinned = requirement.partition("==")
             prefix = f"{re.sub(r'[-_.]+', '_', name)}-{pinned}".lower()
             if not any(n.startswith(prefix) for n in names):
@@ -269,8 +276,9 @@ def setup_steps(choice: SetupChoice, env_dir: Path) -> list[Step]:
         part = default_weights.fetched_path(choice.home, choice.weights).with_suffix(".part")
         steps.append(Step("fetching the default weights", (choice.base_python, "-c", default_weights.FETCH_PROGRAM,
                                                            origin, str(part)), weights=True))
-    return [*steps, Step("installing PyTorch (this takes minutes)", (*pip, *sources, *REQUIREMENTS), pip=True),
-            Step("checking the detector's imports", (python, "-c", _IMPORT_CHECK))]
+    check = ("import ray; " if choice.cluster else "") + _IMPORT_CHECK
+    return [*steps, Step("installing PyTorch (this takes minutes)", (*pip, *sources, *choice.requirements), pip=True),
+            Step("checking the detector's imports", (python, "-c", check))]
 
 
 def _clean_env() -> dict:
@@ -438,7 +446,7 @@ class EnvSetup:
         return True
 
     def _commit(self) -> None:
-        stamp = {"format": STAMP_FORMAT, "version": STAMP_VERSION, "requirements": list(REQUIREMENTS),
+        stamp = {"format": STAMP_FORMAT, "version": STAMP_VERSION, "requirements": list(self.choice.requirements),
                  "device": self.choice.device, "extension_version": self.choice.extension_version,
                  "base_python": self.choice.base_python, "versions": self.versions,
                  "created": time.strftime("%Y-%m-%dT%H:%M:%S")}

@@ -33,6 +33,9 @@ FAR_APART_M = 50_000.0
 # ...nor tiles further than this from the cameras' centre.
 TILES_FAR_M = 5_000.0
 Progress = Callable[[float, str], "bool | None"]
+# Worker errors that skip one photo (counted against max_unreadable) rather than fail the run: it
+# cannot be read, or (on a cluster) every actor that took it died.
+PHOTO_SKIPPED = ("unreadable_photo", "worker_lost")
 
 
 @dataclass(frozen=True)
@@ -69,8 +72,9 @@ class EmbedSettings:
         return self
 
     def worker_options(self) -> dict:
-        return {"tile": int(self.tile), "overlap": int(self.overlap),
-                "score_threshold": float(self.score_threshold)}
+        from .detection_store import detection_options
+
+        return detection_options(self.tile, self.overlap, self.score_threshold)
 
     def locate_settings(self, ground=None):
         from .localize import LocateSettings
@@ -89,7 +93,8 @@ class EmbedJob:
 
     def __init__(self, photos_dir, pose_file, python: str, checkpoint: str, tiles_dir=None,
                  settings: EmbedSettings = EmbedSettings(), scene_georef=None, block=None,
-                 only_photos=None, store_dir=None, reuse: bool = True, area=None, scene_ground=None):
+                 only_photos=None, store_dir=None, reuse: bool = True, area=None, scene_ground=None,
+                 ray: str | None = None, ray_threads: int | None = None):
         """``scene_georef``: the frame the result will be placed into (checked against the pose
         file's before any detection); ``block``: the BlocksExchange block to read; ``only_photos``:
         the pose names to detect (all when None); ``store_dir``: where detections are kept photo by
@@ -97,7 +102,9 @@ class EmbedJob:
         ``area``: ``(x_min, y_min, x_max, y_max)`` in the scene's CRS (the pose file's without a
         scene): only photos that see it are detected, only signs inside it are kept;
         ``scene_ground``: the ground of the meshes already in the scene (``height_at(xy)`` in the
-        scene's local frame), used instead of reading ``tiles_dir``."""
+        scene's local frame), used instead of reading ``tiles_dir``; ``ray``: the Ray cluster
+        the worker fans the photos out to (``ray_cluster``'s addresses), ``ray_threads`` the CPU
+        threads of each of its actors."""
         self.photos_dir = Path(photos_dir) if photos_dir else None
         self.pose_file = Path(pose_file) if pose_file else None
         self.tiles_dir = Path(tiles_dir) if tiles_dir else None
@@ -111,6 +118,8 @@ class EmbedJob:
                                           and self.area[3] > self.area[1]):
             raise InputError(None, "area", f"{list(self.area)}: expected x_min, y_min, x_max, y_max with min < max")
         self.scene_ground = scene_ground
+        self.ray, self.ray_threads = (ray or None), ray_threads
+        self.cluster: dict | None = None   # the Ray cluster the worker drove (its hello's "cluster")
         self._area_corners = None   # the area in the pose file's frame, once the poses are read
         # What the run did, for reports and the headless summary.
         self.counts = {"photos": 0, "detected": 0, "kept": 0, "unreadable": 0, "detections": 0}
@@ -381,9 +390,10 @@ class EmbedJob:
         yield
         from .worker_client import DetectorWorker
 
-        self.worker = DetectorWorker(self.python, self.checkpoint, self.settings.device)
+        self.worker = DetectorWorker(self.python, self.checkpoint, self.settings.device, self.ray, self.ray_threads)
         while not self.worker.ready(self._wait_s):
             yield
+        self.cluster = self.worker.info.get("cluster")
         paths = [files[c.name] for c in cameras]
         by_path = {os.fspath(p): c for p, c in zip(paths, cameras)}
         self._request = self.worker.detect(paths, self.settings.worker_options())
@@ -404,7 +414,7 @@ class EmbedJob:
                         self._keep(store, cam.name, files[cam.name], event["detections"])
                     self.counts["detected"] += 1
                     answered += 1
-                elif kind == "error" and event.get("code") == "unreadable_photo" and event.get("path") in by_path:
+                elif kind == "error" and event.get("code") in PHOTO_SKIPPED and event.get("path") in by_path:
                     self._skip(by_path[event["path"]].name, event["path"], event.get("message", ""))
                     answered += 1
                 elif kind == "error":
@@ -509,6 +519,8 @@ def _photo_error(event: dict) -> str:
     message = event.get("message", "")
     if code == "unreadable_photo":
         return "the detector cannot read this photo (missing, unreadable or not an image)"
+    if code == "bad_cluster":
+        return message
     if code == "out_of_memory":
         return f"the detector ran out of memory on this photo; try a smaller tile ({message})"
     return f"the detector failed on this photo: {message}"

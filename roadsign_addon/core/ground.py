@@ -226,6 +226,20 @@ class TiledGround:
         size = float(np.median(np.max(self._hi - self._lo, axis=1)))
         self._grid = _BoxCells(self._lo, self._hi, max(size, 1.0))
 
+    def __getstate__(self):
+        # Sent to another process (a cluster's task): the index goes, the tiles read here and the
+        # lock stay (the other side reads what it asks for).
+        state = dict(self.__dict__)
+        del state["_lock"]
+        state["_held"] = OrderedDict()
+        return state
+
+    def __setstate__(self, state):
+        import threading
+
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
     @property
     def held_tiles(self) -> list[Path]:
         """The tile files now read and held, least recently asked first."""

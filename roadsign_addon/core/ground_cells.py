@@ -22,6 +22,7 @@ from .association import AssociationSettings, Detection
 # ground height under its camera's look point, and may be off by this much on sloping streets.
 GROUND_SLACK_M = 3.0
 HALO_M = 5.0
+DEFAULT_CELL_M = 200.0     # a cell's side where none is chosen: a few blocks, a few hundred photos
 MAX_STRETCH_M = 300.0      # a ray nearly level with the ground: no more of it than this
 
 
@@ -82,24 +83,32 @@ def ground_cells(stretches: np.ndarray, side_m: float, halo_m: float = HALO_M) -
 
 
 def locate_by_cells(poses, photos_dir, detections: list[Detection], settings, side_m: float,
-                    halo_m: float = HALO_M, locate=None, progress=None):
-    """``localize.locate_signs`` one ground cell at a time (``locate``: the function that locates
-    one cell, by default ``locate_signs`` here; a cluster's task elsewhere), the signs gathered
-    once: the same inventory as locating all at once where every sign's views reach its cell.
-    Detections in photos without a pose reach no cell and are left out."""
-    from .inventory import Inventory
-    from .localize import locate_signs, number_signs
+                    halo_m: float = HALO_M, locate_cells=None, progress=None):
+    """``localize.locate_signs`` one ground cell at a time, the signs gathered once: the same
+    inventory as locating all at once where every sign's views reach its cell. Detections in
+    photos without a pose reach no cell and are left out.
 
-    locate = locate or locate_signs
+    ``locate_cells(poses, photos_dir, parts, settings)`` locates each part (a cell's detections)
+    and yields ``(part index, Inventory)`` in any order (a cluster's tasks as they finish); by
+    default each in turn here. ``progress(done, total, stage)`` returning False cancels.
+    """
+    from .inventory import Inventory
+    from .localize import number_signs
+
     cameras = {c.name: c for c in poses.cameras}
     known = [i for i, d in enumerate(detections) if d.photo in cameras]
     cells = ground_cells(ray_stretches(cameras, [detections[i] for i in known], settings.ground,
                                        settings.association), side_m, halo_m)
+    parts = [[detections[known[i]] for i in cell.detections] for cell in cells]
+    located = {}
+    for index, part in (locate_cells or locate_each)(poses, photos_dir, parts, settings):
+        located[index] = part
+        if progress is not None and progress(len(located), len(cells), "locating cells") is False:
+            raise InterruptedError("localisation cancelled")
+    # Gathered in cell order whatever order the cells finished in, so the numbering is the same.
     signs, unlocated, used = [], {}, set()
     for n, cell in enumerate(cells):
-        if progress is not None and progress(n, len(cells), "locating cells") is False:
-            raise InterruptedError("localisation cancelled")
-        part = locate(poses, photos_dir, [detections[known[i]] for i in cell.detections], settings)
+        part = located[n]
         for sign in part.signs:
             if cell.holds(sign.center):
                 signs.append(sign)
@@ -108,3 +117,11 @@ def locate_by_cells(poses, photos_dir, detections: list[Detection], settings, si
             unlocated.setdefault((u.photo, tuple(u.box)), u)
     left = [u for key, u in unlocated.items() if key not in used]
     return Inventory(poses.georef, number_signs(signs), left)
+
+
+def locate_each(poses, photos_dir, parts, settings):
+    """``(index, Inventory)`` of each part located in turn, in this process."""
+    from .localize import locate_signs
+
+    for index, part in enumerate(parts):
+        yield index, locate_signs(poses, photos_dir, part, settings)

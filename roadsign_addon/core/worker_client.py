@@ -45,15 +45,22 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1]
 WORKER_MODULE = f"{PACKAGE_DIR.name}.detector.worker"
 
 
-def worker_command(python: str, checkpoint: str | None, device: str = "auto"):
+def worker_command(python: str, checkpoint: str | None, device: str = "auto", ray: str | None = None,
+                   ray_threads: int | None = None):
     """``(argv, cwd, env)`` that start the worker: this package's folder is importable by its
     name (its parent on ``PYTHONPATH``, in place of Blender's own, which would confuse another
-    interpreter); cwd is the checkout where the add-on runs from one."""
+    interpreter); cwd is the checkout where the add-on runs from one. ``ray``: the cluster
+    address the worker drives (``auto``, ``local`` or ``HOST:PORT``), ``ray_threads`` its actors'
+    CPU threads."""
     from .files import checkout_root
 
     argv = [python, "-m", WORKER_MODULE, "--device", device]
     if checkpoint:
         argv += ["--checkpoint", checkpoint]
+    if ray:
+        argv += ["--ray", ray]
+        if ray_threads:
+            argv += ["--ray-threads", str(int(ray_threads))]
     root = checkout_root()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONHOME", "PYTHONPATH")}
     env["PYTHONPATH"] = str(PACKAGE_DIR.parent)
@@ -86,11 +93,12 @@ def default_checkpoint() -> str:
 class DetectorWorker:
     """One worker process. Use as a context manager, or call ``close()``."""
 
-    def __init__(self, python: str, checkpoint: str | None, device: str = "auto"):
+    def __init__(self, python: str, checkpoint: str | None, device: str = "auto", ray: str | None = None,
+                 ray_threads: int | None = None):
         self.python = os.fspath(python) if python else ""
         self.checkpoint = os.fspath(checkpoint) if checkpoint else None
         self._check_paths()
-        argv, cwd, env = worker_command(self.python, self.checkpoint, device)
+        argv, cwd, env = worker_command(self.python, self.checkpoint, device, ray, ray_threads)
         try:
             self._proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -178,6 +186,9 @@ class DetectorWorker:
                 # Building the model imports torch: a worker without it reports that here.
                 raise self._missing_module(event.get("message", "")) or \
                     WorkerError(None, "Detector Weights", f"cannot be loaded: {event.get('message')}")
+            if kind == "error" and event.get("code") == "bad_cluster":
+                self.close()
+                raise WorkerError(None, "Ray Cluster", event.get("message", ""))
             if kind == "error":
                 raise self._fail(f"the detector worker refused to start: {event.get('message')}")
             raise self._fail(f"the detector worker began with {kind!r} instead of hello")

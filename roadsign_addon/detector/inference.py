@@ -24,7 +24,9 @@ also ask for an overlap of at least the largest sign, so that every sign lies wh
 
 from __future__ import annotations
 
+import json
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -252,23 +254,25 @@ def detect_to_json(model, paths: Iterable, out, classes=SIGN_CLASSES, settings: 
     file); by default each photo's file name. Returns the written document. Every photo gets an
     entry, an empty list where nothing was found.
     """
-    import json
-
     from ..core.files import write_text_atomic
 
     paths = [os.fspath(p) for p in paths]
     keys = [Path(p).name for p in paths] if keys is None else list(keys)
+    _check_unique_keys(paths, keys)
+    found = detect_photos(model, paths, classes, settings, device, progress)
+    images = {key: dets for key, (_, dets) in zip(keys, found)}
+    doc = {"images": images}
+    write_text_atomic(out, json.dumps(doc, indent=1))
+    return doc
+
+
+def _check_unique_keys(paths: list[str], keys: list[str]) -> None:
     seen: dict[str, str] = {}
     for p, key in zip(paths, keys, strict=True):
         if key in seen:
             raise InputError(p, None, f"two photos are named {key!r} (the other: {seen[key]}); "
                                       "DET.json keys photos by name")
         seen[key] = p
-    found = detect_photos(model, paths, classes, settings, device, progress)
-    images = {key: dets for key, (_, dets) in zip(keys, found)}
-    doc = {"images": images}
-    write_text_atomic(out, json.dumps(doc, indent=1))
-    return doc
 
 
 def posed_photos(folder, pose_file, block=None) -> tuple[list[Path], list[str]]:
@@ -313,13 +317,23 @@ def add_arguments(parser) -> None:
                                                                              f"(default {d.batch_size})")
     parser.add_argument("--score-threshold", type=float, default=d.score_threshold,
                         help=f"drop boxes scoring less (default {d.score_threshold}; ~0.05 for evaluate)")
+    from ..core import detection_store
+    from ..ray_cluster import add_arguments as add_ray_arguments
+
+    detection_store.add_arguments(parser)
+
+    add_ray_arguments(parser, "detect", detects=True)
+
 
 
 def run(args) -> int:
     """``roadsign detect``: every photo of ``--images`` (or those ``--cameras`` poses) through the
-    checkpoint into ``--out``."""
+    checkpoint into ``--out``, here or on a Ray cluster (``--ray``), each photo's answer kept as
+    it comes (``core.detection_store``)."""
     from tqdm import tqdm
 
+    from ..core import detection_store
+    from ..core.files import write_text_atomic
     from .checkpoint import load_detector
 
     settings = TileSettings(tile=args.tile, overlap=args.overlap, batch_size=args.batch_size,
@@ -329,20 +343,66 @@ def run(args) -> int:
     elif args.block is not None:
         raise InputError(None, "--block", "chooses a block of the --cameras pose file; none is given")
     else:
-        photos, keys = photo_files(args.images), None
-    detector = load_detector(args.checkpoint, resolve_device(args.device))
-    bar = tqdm(total=len(photos), unit="photo", desc="detect")
+        photos = photo_files(args.images)
+        keys = [p.name for p in photos]
+    paths = [os.fspath(p) for p in photos]
+    _check_unique_keys(paths, keys)
+    # The weights are checked here, on the driver, before any cluster is asked for anything.
+    detector = load_detector(args.checkpoint, "cpu" if args.ray else resolve_device(args.device))
+    store = detection_store.DetectionStore(args.detections_dir or detection_store.default_folder(), args.checkpoint,
+                                           detection_store.detection_options(settings.tile, settings.overlap,
+                                                                             settings.score_threshold))
+    key_of = dict(zip(paths, keys))
+    photo_keys = {p: detection_store.file_key(p) for p in paths}
+    images: dict[str, list] = {}
+    if args.resume:
+        for p in paths:
+            try:
+                kept = store.get(photo_keys[p])
+            except InputError as e:
+                print(f"roadsign detect: {e}; detecting that photo again", file=sys.stderr)
+                kept = None
+            if kept is not None:
+                images[key_of[p]] = kept
+    todo = [p for p in paths if key_of[p] not in images]
+    failed: list[str] = []
+    bar = tqdm(total=len(paths), initial=len(paths) - len(todo), unit="photo", desc="detect")
 
-    def progress(done, total, photo):
-        bar.set_postfix_str(f"{photo} tile {done}/{total}", refresh=True)
-        if done == total:
-            bar.update(1)
+    def take(event):
+        path = event["path"]
+        if event["type"] == "progress":
+            bar.set_postfix_str(f"{event['photo']} tile {event['done']}/{event['total']}", refresh=True)
+            return
+        bar.update(1)
+        if event["type"] == "result":
+            store.put(photo_keys[path], key_of[path], event["detections"])
+            images[key_of[path]] = event["detections"]
+        else:
+            failed.append(f"{path}: {event['message']}")
 
     try:
-        doc = detect_to_json(detector.model, photos, args.out, detector.classes, settings, progress=progress,
-                             keys=keys)
+        if todo and args.ray:
+            from ..ray_cluster import connect
+            from .fan_out import ClusterDetector
+
+            fanned = ClusterDetector(connect(args.ray), args.checkpoint, args.device, threads=args.ray_threads)
+            try:
+                for event in fanned.detect(todo, settings):
+                    take(event)
+            finally:
+                fanned.close()
+        elif todo:
+            from .worker import detect_here
+
+            detect_here(todo, settings, detector, take, lambda: False)
     finally:
         bar.close()
-    n = sum(len(v) for v in doc["images"].values())
-    print(f"{n} signs in {len(photos)} photos -> {args.out}")
+    if failed:
+        raise InputError(args.out, None, f"not written: {len(failed)} of {len(paths)} photos failed, first "
+                         f"{failed[0]}; the {len(images)} others are kept: run again with --resume to detect "
+                         "only what is missing")
+    write_text_atomic(args.out, json.dumps({"images": {key: images[key] for key in keys}}, indent=1))
+    n = sum(len(v) for v in images.values())
+    kept = len(paths) - len(todo)
+    print(f"{n} signs in {len(paths)} photos ({len(todo)} detected, {kept} kept) -> {args.out}")
     return 0

@@ -55,6 +55,16 @@ with ``code``:
   there when the request had one, ``photo``/``path`` are absent. A bad detect gets no
   ``done``. The worker stays up.
 
+On a Ray cluster (``--ray auto|local|ADDRESS [--ray-threads N]``) the worker is the cluster's
+driver (``detector/fan_out.py``): its hello says ``"device": "ray"`` and adds ``"cluster":
+{"address", "nodes", "cpus", "gpus", "actors", "devices"}``; a cluster it cannot use is a
+first-line ``{"type": "error", "code": "bad_cluster", ...}`` (exit status 2). Photos are
+detected several at once, so their events interleave (each names its photo); progress events
+add ``"actor": {"node", "ip", "pid", "device"}``, results add ``"seconds"`` (the actor's time) and
+``"tries"``. Two more codes: ``worker_lost``, a photo whose actor died on every try (the request
+goes on), and ``bad_cluster``, a request the cluster cannot take (a node that cannot read a
+photo: nothing of it was detected; its ``done`` follows).
+
 A cancel stops its request at the next tile boundary, or before it starts when it waits; the
 answer is ``{"type": "cancelled", "id": ...}`` instead of ``done``. A cancel for a request that
 has already finished (its ``done`` is out) or was never sent is ignored. ``shutdown`` or the end
@@ -75,6 +85,8 @@ from pathlib import Path
 
 from ..core.errors import InputError
 
+from ..ray_cluster import add_arguments as add_ray_arguments, connect
+from .fan_out import ClusterDetector
 from .inference import TileSettings, detect_photo, resolve_device
 
 PROTOCOL = 1
@@ -236,6 +248,30 @@ def out_of_memory(error: BaseException) -> bool:
     return isinstance(error, RuntimeError) and any(s in str(error) for s in _OUT_OF_MEMORY)
 
 
+def detect_outcome(detector, path: str, settings: TileSettings, progress) -> dict:
+    """One photo's answer: ``{"type": "result", "detections": [...]}`` or ``{"type": "error",
+    "code", "message"}`` (the codes above); a photo's failure is its own, never raised. A cancel
+    from ``progress`` raises InterruptedError."""
+    name = Path(path).name
+    try:
+        found = detect_photo(detector.model, path, detector.classes, settings, progress=progress)
+    except InterruptedError:
+        raise
+    except InputError as e:
+        return {"type": "error", "code": "unreadable_photo", "message": str(e)}
+    except Exception as e:
+        if not out_of_memory(e):
+            log(f"photo {path}:\n{traceback.format_exc()}")
+            return {"type": "error", "code": "internal", "message": f"{name}: {type(e).__name__}: {e}"}
+        import torch
+
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+        return {"type": "error", "code": "out_of_memory",
+                "message": f"{name}: {str(e).splitlines()[0] if str(e) else 'out of memory'}"}
+    return {"type": "result", "detections": found}
+
+
 def run_detect(request: dict, detector, channel: Channel, requests: Requests) -> None:
     """Detect in each photo of ``request``, sending its events; one photo's failure is its own."""
     rid = request["id"]
@@ -243,42 +279,41 @@ def run_detect(request: dict, detector, channel: Channel, requests: Requests) ->
         if detector is None:
             channel.error("bad_request", "the worker was started without --checkpoint", rid)
             return
-        import torch
 
-        for path in request["photos"]:
-            if requests.is_cancelled(rid):
-                channel.send({"type": "cancelled", "id": rid})
-                return
-            name = Path(path).name
+        def send(event):
+            channel.send({**event, "id": rid})
 
-            def progress(done, total, _photo, path=path, name=name):
-                channel.send({"type": "progress", "id": rid, "photo": name, "path": path,
-                              "done": done, "total": total})
-                return not requests.is_cancelled(rid)
+        def cancelled():
+            return requests.is_cancelled(rid)
 
-            try:
-                found = detect_photo(detector.model, path, detector.classes, request["settings"],
-                                     progress=progress)
-            except InterruptedError:
-                channel.send({"type": "cancelled", "id": rid})
-                return
-            except InputError as e:
-                channel.error("unreadable_photo", str(e), rid, path)
-                continue
-            except Exception as e:
-                if not out_of_memory(e):
-                    log(f"request {rid!r}, photo {path}:\n{traceback.format_exc()}")
-                    channel.error("internal", f"{name}: {type(e).__name__}: {e}", rid, path)
-                    continue
-                if torch.cuda.is_available():
-                    torch.cuda.empty_cache()
-                channel.error("out_of_memory", f"{name}: {str(e).splitlines()[0] if str(e) else 'out of memory'}",
-                              rid, path)
-                continue
-            channel.send({"type": "result", "id": rid, "photo": name, "path": path, "detections": found})
+        try:
+            if isinstance(detector, ClusterDetector):
+                for event in detector.detect(request["photos"], request["settings"], cancelled):
+                    send(event)
+            else:
+                detect_here(request["photos"], request["settings"], detector, send, cancelled)
+        except InterruptedError:
+            channel.send({"type": "cancelled", "id": rid})
+            return
+        except InputError as e:   # the cluster cannot take the request (a node that cannot read a photo)
+            channel.error("bad_cluster", str(e), rid)
         channel.send({"type": "done", "id": rid})
     finally:
         requests.finish(rid)
+
+
+def detect_here(photos: list[str], settings: TileSettings, detector, send, cancelled) -> None:
+    """Detect in ``photos`` in this process, one after another, ``send``-ing their events."""
+    for path in photos:
+        if cancelled():
+            raise InterruptedError(path)
+        name = Path(path).name
+
+        def progress(done, total, _photo, path=path, name=name):
+            send({"type": "progress", "photo": name, "path": path, "done": done, "total": total})
+            return not cancelled()
+
+        send({**detect_outcome(detector, path, settings, progress), "photo": name, "path": path})
 
 
 def serve(detector, stdin, channel: Channel) -> None:
@@ -314,10 +349,12 @@ def main(argv: list[str] | None = None) -> int:
                                      description="roadsign detector worker (line-delimited JSON on stdin/stdout)")
     parser.add_argument("--checkpoint", metavar="CKPT", help="detector checkpoint to load")
     parser.add_argument("--device", default="auto", help="cpu, cuda or auto (default: cuda where available)")
+    add_ray_arguments(parser, "detect (this worker is the cluster's driver);", detects=True)
     args = parser.parse_args(argv)
     channel = Channel(_protocol_stream())
     try:
-        device = resolve_device(args.device)
+        # On a cluster the weights are loaded here only to check them: the nodes' devices detect.
+        device = resolve_device("cpu" if args.ray else args.device)
     except InputError as e:
         channel.error("bad_device", str(e))
         return 2
@@ -336,9 +373,27 @@ def main(argv: list[str] | None = None) -> int:
                                             f"({type(e).__name__}: {e})")
             return 2
         log(f"loaded {args.checkpoint} ({detector.builder}) on {device}")
-    channel.send({"type": "hello", "protocol": PROTOCOL, "device": device,
-                  "model": detector.describe() if detector is not None else None})
-    serve(detector, sys.stdin.buffer, channel)
+    hello = {"type": "hello", "protocol": PROTOCOL, "device": device,
+             "model": detector.describe() if detector is not None else None}
+    if args.ray and detector is not None:
+        try:
+            cluster = connect(args.ray)
+            fanned = ClusterDetector(cluster, args.checkpoint, args.device, threads=args.ray_threads)
+            actors = fanned.start()
+        except InputError as e:
+            channel.error("bad_cluster", str(e))
+            return 2
+        hello["device"] = "ray"
+        hello["cluster"] = {**cluster.describe(), "actors": len(actors),
+                            "devices": sorted({a["device"] for a in actors})}
+        log(f"detecting on the Ray cluster at {cluster.address}: {len(actors)} actors")
+        detector = fanned
+    channel.send(hello)
+    try:
+        serve(detector, sys.stdin.buffer, channel)
+    finally:
+        if isinstance(detector, ClusterDetector):
+            detector.close()
     log("exiting")
     return 0
 

@@ -1,0 +1,287 @@
+"""Detection fanned out over a Ray cluster, photo by photo, with the worker protocol's events.
+
+Each actor loads the weights once (they reach every node through the object store, so no node
+needs its own copy) and detects whole photos it reads from their path: one actor per GPU where
+the cluster has GPUs, else one per ``threads`` CPU cores. An actor holds one photo at a time and
+the driver hands out the next as each answers, so neither side ever holds more than a photo per
+actor; answers stream back as they come, tile progress included (each actor's ``detect`` is a
+streaming generator).
+
+Faults: a photo whose actor dies mid-photo (a killed process, a lost node) goes back to the
+front of the queue for another actor, at most ``retries`` more times, and the dead actor is
+replaced; a photo answers once, so nothing is counted twice. A photo that fails on every try is
+answered with an error (code ``worker_lost``), and the run goes on. A cancel kills the actors at
+once (their photos are simply not answered) and the next run starts new ones.
+
+Before any photo is handed out every actor reports where it runs and whether its node could load
+torch and the weights, and one actor on each node checks that the node can read every photo: a
+problem there stops the run with the node and the photo named.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Callable, Iterator
+
+from ..core.errors import InputError
+from ..ray_cluster import ACTOR_THREADS
+
+RETRIES = 2                 # more tries of a photo whose actor died
+POLL_S = 0.2                # how often the driver looks for a cancel
+START_TIMEOUT_S = 600.0     # importing torch and loading the weights on a cold node
+_DONE = object()
+
+
+class PhotoDetector:
+    """An actor's body: the detector loaded once on its node, detecting one photo per call.
+
+    Whatever keeps the node from detecting is kept in ``problem`` rather than raised, so that the
+    driver can name the node in its message (Ray's own report of a failed actor is a traceback).
+    """
+
+    def __init__(self, weights: bytes, device: str, threads: int | None):
+        import socket
+        import tempfile
+
+        self.where = {"node": socket.gethostname(), "ip": _node_ip(), "pid": os.getpid(), "device": device}
+        self.problem = None
+        self.detector = None
+        try:
+            import torch
+        except ImportError as e:
+            self.problem = f"torch cannot be imported there ({e})"
+            return
+        if threads:
+            torch.set_num_threads(int(threads))
+        from .checkpoint import load_detector
+        from .inference import resolve_device
+
+        try:
+            device = self.where["device"] = resolve_device(device)
+            with tempfile.TemporaryDirectory(prefix="roadsign-weights-") as folder:
+                path = Path(folder) / "weights.pt"
+                path.write_bytes(weights)
+                self.detector = load_detector(path, device)
+        except Exception as e:   # an InputError, or a builder that fails on this node's libraries
+            self.problem = f"the weights cannot be loaded there ({type(e).__name__}: {e})"
+
+    def describe(self) -> dict:
+        return {**self.where, "problem": self.problem}
+
+    def unreadable(self, paths: list[str]) -> list[tuple[str, str]]:
+        """``(path, why)`` of the photos this node cannot read."""
+        bad = []
+        for p in paths:
+            if not os.path.isfile(p):
+                bad.append((p, "no such file"))
+            elif not os.access(p, os.R_OK):
+                bad.append((p, "not readable"))
+        return bad
+
+    def detect(self, path: str, settings):
+        """Stream ``progress`` events, then the photo's ``result`` or ``error`` (worker protocol,
+        without ids; the result with ``seconds``, this actor's time on it, and ``peak_rss_mb``, its
+        process's peak memory so far)."""
+        from .worker import detect_outcome
+
+        if self.detector is None:
+            yield {"type": "error", "code": "internal", "message": f"{self.where['ip']}: {self.problem}"}
+            return
+        events: queue.Queue = queue.Queue()
+
+        def progress(done, total, _photo):
+            events.put({"type": "progress", "done": done, "total": total, "actor": self.where})
+
+        def work():
+            started = time.perf_counter()
+            try:
+                outcome = detect_outcome(self.detector, path, settings, progress)
+                events.put({**outcome, "seconds": round(time.perf_counter() - started, 4), "actor": self.where,
+                            "peak_rss_mb": peak_rss_mb()})
+            finally:
+                events.put(_DONE)
+
+        threading.Thread(target=work, daemon=True, name="roadsign-actor-photo").start()
+        while (event := events.get()) is not _DONE:
+            yield event
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB)."""
+    import resource
+
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss   # kilobytes on Linux, bytes on macOS
+    return round(kb / (1 << 20) if sys.platform == "darwin" else kb / 1024, 1)
+
+
+def _node_ip() -> str:
+    try:
+        import ray
+
+        return ray.util.get_node_ip_address()
+    except Exception:
+        return "?"
+
+
+class ClusterDetector:
+    """The driver's side: actors on ``cluster`` (a ``ray_cluster.Cluster``), photos handed out,
+    answers streamed back. ``detect()`` may be called again; ``close()`` frees the actors."""
+
+    def __init__(self, cluster, checkpoint, device: str = "auto", threads: int | None = None,
+                 actors: int | None = None, retries: int = RETRIES):
+        self.cluster, self.checkpoint, self.device = cluster, os.fspath(checkpoint), device
+        self.threads, self.wanted, self.retries = threads, actors, int(retries)
+        self._weights = None
+        self._actors: list = []
+        self.where: list[dict] = []     # each started actor's describe()
+        self.lost = 0                   # actors that died during runs
+
+    # --- actors ---
+
+    def plan(self) -> tuple[int, dict, str, int | None]:
+        """``(actors, Ray resources per actor, device, threads per actor)``."""
+        if self.device != "cpu" and self.cluster.gpus >= 1:
+            return self.wanted or self.cluster.gpus, {"num_gpus": 1, "num_cpus": 1}, "cuda", self.threads
+        if self.device not in ("cpu", "auto"):
+            raise InputError(None, "--device", f"{self.device}: the Ray cluster at {self.cluster.address} "
+                                               "has no GPU")
+        biggest = max([int(n["cpus"]) for n in self.cluster.nodes] or [1])
+        threads = max(1, min(self.threads or ACTOR_THREADS, biggest))
+        count = self.wanted or max(1, sum(int(n["cpus"]) // threads for n in self.cluster.nodes))
+        return count, {"num_cpus": threads}, "cpu", threads
+
+    def _new_actor(self):
+        import ray
+
+        count, resources, device, threads = self.plan()
+        if self._weights is None:
+            try:
+                self._weights = ray.put(Path(self.checkpoint).read_bytes())
+            except OSError as e:
+                raise InputError(self.checkpoint, None, f"cannot be read ({e.strerror or e})") from None
+        remote = ray.remote(**resources)(PhotoDetector)
+        return remote.remote(self._weights, device, threads)
+
+    def start(self) -> list[dict]:
+        """Start the actors and wait until each has loaded the weights; an InputError naming the
+        node where one cannot."""
+        import ray
+
+        count = self.plan()[0]
+        self._actors = [self._new_actor() for _ in range(count)]
+        refs = [a.describe.remote() for a in self._actors]
+        ready, waiting = ray.wait(refs, num_returns=len(refs), timeout=START_TIMEOUT_S)
+        if waiting:
+            self.close()
+            raise InputError(None, "--ray", f"{len(waiting)} of {count} detector actors did not start within "
+                             f"{START_TIMEOUT_S:.0f} s on the cluster at {self.cluster.address} (it has "
+                             f"{self.cluster.cpus} CPUs, {self.cluster.gpus} GPUs; each actor asks "
+                             f"{self.plan()[1]})")
+        try:
+            self.where = ray.get(refs)
+        except ray.exceptions.RayActorError as e:
+            self.close()
+            raise InputError(None, "--ray", f"a detector actor failed to start: {_first_line(e)}") from None
+        for w in self.where:
+            if w["problem"]:
+                self.close()
+                raise InputError(None, f"node {w['ip']} ({w['node']})", w["problem"])
+        return self.where
+
+    def check_photos(self, paths: list[str]) -> None:
+        """An InputError naming the node and the photo, where a node that detects cannot read one."""
+        import ray
+
+        one_per_node = {}
+        for actor, w in zip(self._actors, self.where):
+            one_per_node.setdefault(w["ip"], (actor, w))
+        checks = {ip: actor.unreadable.remote(list(paths)) for ip, (actor, _) in one_per_node.items()}
+        for ip, ref in checks.items():
+            bad = ray.get(ref)
+            if bad:
+                path, why = bad[0]
+                more = f" (and {len(bad) - 1} more photos)" if len(bad) > 1 else ""
+                raise InputError(path, f"node {ip} ({one_per_node[ip][1]['node']})",
+                                 f"{why} there{more}: the photos must be at the same path on every node")
+
+    def close(self) -> None:
+        """Kill the actors (any photo they hold is dropped unanswered)."""
+        import ray
+
+        for actor in self._actors:
+            try:
+                ray.kill(actor)
+            except Exception:   # already gone
+                pass
+        self._actors, self.where = [], []
+
+    # --- photos ---
+
+    def detect(self, paths, settings, cancelled: Callable[[], bool] = lambda: False) -> Iterator[dict]:
+        """The worker protocol's events for ``paths`` (progress, then one result or error per photo,
+        each with ``photo`` and ``path``), in the order they come. A cancel raises InterruptedError
+        within ``POLL_S`` and kills the actors."""
+        import ray
+
+        paths = [os.fspath(p) for p in paths]
+        if not self._actors:
+            self.start()
+        self.check_photos(paths)
+        waiting = deque((p, 0) for p in paths)
+        running: dict = {}                  # streaming generator -> (actor, path, tries)
+        idle = list(self._actors)
+        budget = len(self._actors) * (self.retries + 1)   # replacements before the run gives up
+        try:
+            while waiting or running:
+                if cancelled():
+                    raise InterruptedError("detection cancelled")
+                while idle and waiting:
+                    actor, (path, tries) = idle.pop(), waiting.popleft()
+                    running[actor.detect.options(num_returns="streaming").remote(path, settings)] = (actor, path, tries)
+                if not running:
+                    raise InputError(None, "--ray", f"the cluster at {self.cluster.address} lost every detector "
+                                                    f"actor; {len(waiting)} photos were not detected")
+                ready, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
+                for gen in ready:
+                    actor, path, tries = running[gen]
+                    name = Path(path).name
+                    try:
+                        event = ray.get(next(gen))
+                    except StopIteration:
+                        event = {"type": "error", "code": "internal", "message": f"{name}: the actor gave no answer"}
+                    except ray.exceptions.RayActorError as e:
+                        del running[gen]
+                        self.lost += 1
+                        self._actors.remove(actor)
+                        if budget > 0:
+                            budget -= 1
+                            fresh = self._new_actor()
+                            self._actors.append(fresh)
+                            idle.append(fresh)
+                        if tries < self.retries:
+                            waiting.appendleft((path, tries + 1))
+                        else:
+                            yield {"type": "error", "code": "worker_lost", "tries": tries + 1, "photo": name,
+                                   "path": path, "message": f"{name}: its detector actor died on each of "
+                                                            f"{tries + 1} tries ({_first_line(e)})"}
+                        continue
+                    if event["type"] != "progress":
+                        del running[gen]
+                        idle.append(actor)
+                        event["tries"] = tries + 1
+                    yield {**event, "photo": name, "path": path}
+        except BaseException:
+            # A cancel, an error, or a caller that stopped reading: what the actors hold is dropped.
+            self.close()
+            raise
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
