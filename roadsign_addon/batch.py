@@ -181,6 +181,14 @@ def _embed(args, out: Path, inventory_path: Path, summary: dict):
             raise InputError(None, "--python", "no detector interpreter: none is set up for this Blender user "
                                                "(Set Up Detector in the add-on preferences) and none given; give "
                                                "--python PYTHON, an interpreter with torch")
+        ray_address, locate_cells = args.ray, None
+        if args.ray:
+            # This process joins the cluster too, to locate the ground cells as its tasks; the
+            # detector worker then joins it by its address (``local`` would start a second one).
+            from .cell_tasks import locate_cells_on_ray
+            from .ray_cluster import connect
+
+            ray_address, locate_cells = connect(args.ray).address, locate_cells_on_ray
         settings = EmbedSettings(score_threshold=args.score_threshold, tile=args.tile, device=args.device,
                                  method="paper" if args.paper else "refined", place_doubtful=args.place_doubtful,
                                  max_unreadable=args.max_unreadable, style=args.style)
@@ -188,7 +196,7 @@ def _embed(args, out: Path, inventory_path: Path, summary: dict):
                        scene_georef=scene_georef, block=args.block, area=args.area,
                        scene_ground=scene_ground(scene),
                        store_dir=args.detections_dir or detections_folder(), reuse=args.resume,
-                       ray=args.ray, ray_threads=args.ray_threads)
+                       ray=ray_address, ray_threads=args.ray_threads, locate_cells=locate_cells)
         shown = [None]
 
         def progress(fraction, message):

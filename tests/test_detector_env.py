@@ -255,3 +255,25 @@ def test_the_default_weights_are_fetched_once_and_kept_only_when_they_are_the_ex
 
 
 original_steps = detector_env.setup_steps
+
+
+def test_a_detector_for_a_ray_cluster_also_gets_ray(tmp_path):
+    from roadsign_addon.core.detector_env import RAY_REQUIREMENT
+
+    assert RAY_REQUIREMENT.startswith("ray==") and RAY_REQUIREMENT not in REQUIREMENTS
+    plain = detector_env.setup_steps(choice(tmp_path), tmp_path / "home" / "env-1")
+    cluster = detector_env.setup_steps(choice(tmp_path, cluster=True), tmp_path / "home" / "env-1")
+    assert RAY_REQUIREMENT not in plain[1].argv and RAY_REQUIREMENT in cluster[1].argv
+    assert "import ray" not in plain[-1].argv[-1] and cluster[-1].argv[-1].startswith("import ray; ")
+    wheels = tmp_path / "wheels"
+    wheels.mkdir()
+    for name in ("torch-2.14.1-cp311-cp311-x.whl", "torchvision-0.29.1-cp311-cp311-x.whl",
+                 "numpy-1.26.4-cp311-cp311-x.whl", "opencv_contrib_python_headless-4.11.0.86-cp37-abi3-x.whl"):
+        (wheels / name).write_bytes(b"")
+    check_choice(choice(tmp_path, wheel_folder=str(wheels)))
+    with pytest.raises(SetupError, match=rf"holds no wheel of {RAY_REQUIREMENT}"):
+        check_choice(choice(tmp_path, wheel_folder=str(wheels), cluster=True))
+    # An environment set up with Ray is as ready as one without.
+    (tmp_path / "home").mkdir()
+    env = fake_env(tmp_path / "home", requirements=(*REQUIREMENTS, RAY_REQUIREMENT))
+    assert env_status(tmp_path / "home").ready and env_status(tmp_path / "home").python == str(venv_python(env))

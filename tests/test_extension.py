@@ -141,6 +141,15 @@ def test_the_detector_is_the_preferences_then_the_set_up_environment_then_the_ch
         prefs.detector_python, prefs.checkpoint = "/opt/py/bin/python", "/data/w.pt"
         active = detector_setup.active_detector(bpy.context)
         assert (active.python, active.checkpoint, active.source) == ("/opt/py/bin/python", "/data/w.pt", "preferences")
+        # A Ray Cluster set in the preferences sends Detect & Embed's photos to that cluster.
+        from roadsign_addon.blender import detect_embed
+        from roadsign_addon.ray_cluster import ACTOR_THREADS
+
+        assert prefs.ray_cluster == "" and prefs.ray_threads == ACTOR_THREADS
+        assert detect_embed.job_for_scene(bpy.context).ray is None
+        prefs.ray_cluster, prefs.ray_threads = " 10.0.0.5:6379 ", 8
+        job = detect_embed.job_for_scene(bpy.context)
+        assert (job.ray, job.ray_threads) == ("10.0.0.5:6379", 8)
     finally:
         addon_utils.disable(ADDON_PACKAGE, default_set=True, handle_error=None)
     assert addon_preferences(bpy.context) is None

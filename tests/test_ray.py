@@ -180,12 +180,40 @@ def test_embed_through_the_worker_on_the_cluster_locates_what_one_process_does(c
                         ci_scene / "mesh", EmbedSettings(tile=2048, device="cpu"),
                         store_dir=tmp_path / ("cluster" if more else "here"), **more)
 
+    from roadsign_addon.cell_tasks import locate_cells_on_ray
+
     here = job()
     here.run()
     there = job(ray=cluster, ray_threads=1)
     there.run()
-    assert there.worker is None and there.counts["detected"] == 27
+    assert there.worker is None and there.counts["detected"] == 27 and there.cluster["actors"] == 2
     assert there.inventory.to_json() == here.inventory.to_json() and len(here.inventory.signs) == 8
+    # As `roadsign embed --ray` runs it: the signs located by ground cells as the cluster's tasks.
+    by_cells = job(ray=cluster, ray_threads=1, locate_cells=locate_cells_on_ray)
+    by_cells.run()
+    assert by_cells.counts["kept"] == 27   # the run before kept every photo in the same store
+    assert _rounded(by_cells.inventory.to_json()) == _rounded(here.inventory.to_json())
+
+
+def test_roadsign_embed_on_the_cluster_places_the_signs_and_names_the_cluster(cluster, truth, ci_scene, tmp_path):
+    import subprocess
+
+    pytest.importorskip("bpy")
+    from roadsign_addon.core import templates as catalogue
+
+    if not catalogue.TEMPLATES_BLEND.is_file():
+        pytest.skip("templates.blend has not been built")
+    out = tmp_path / "out" / "city-signs.blend"
+    done = subprocess.run([sys.executable, "-m", "roadsign_addon.cli", "embed", "--images", str(ci_scene / "photos"),
+                           "--cameras", str(ci_scene / "cameras.xml"), "--tiles", str(ci_scene / "mesh"),
+                           "--checkpoint", str(truth / "truth.pt"), "--python", sys.executable, "--tile", "2048",
+                           "--device", "cpu", "--detections-dir", str(tmp_path / "store"), "--out", str(out),
+                           "--inventory", str(tmp_path / "signs.json"), "--ray", cluster, "--ray-threads", "1"],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(out.with_name("city-signs.summary.json").read_text())
+    assert summary["status"] == "ok" and summary["placed"] == 8 and summary["photos"]["detected"] == 27
+    assert summary["cluster"]["address"] == cluster and summary["cluster"]["actors"] == 2
 
 
 def test_sharded_localisation_on_the_cluster_equals_one_process(cluster, ci_scene, tmp_path):
@@ -217,6 +245,38 @@ def _rounded(value):
     if isinstance(value, dict):
         return {k: _rounded(v) for k, v in value.items()}
     return value
+
+
+def test_without_ray_nothing_imports_it(truth, ci_scene, tmp_path):
+    import subprocess
+
+    argv = ["detect", "--checkpoint", str(truth / "truth.pt"), "--images", str(ci_scene / "photos"), "--tile", "2048",
+            "--device", "cpu", "--detections-dir", str(tmp_path / "store"), "--out", str(tmp_path / "DET.json")]
+    code = ("import sys\n"
+            "from roadsign_addon.cli import main\n"
+            f"rc = main({argv!r})\n"
+            "import roadsign_addon.detector.worker, roadsign_addon.cell_tasks, roadsign_addon.batch\n"
+            "print(rc, 'ray' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines()[-1] == "0 False"
+
+
+def test_bench_scale_times_each_setting_on_the_same_photos_with_the_same_answers(cluster, truth, tmp_path):
+    from training.bench import scale
+
+    parser = argparse.ArgumentParser()
+    scale.add_arguments(parser)
+    args = parser.parse_args(["--photos", "3", "--large", "0", "--checkpoint", str(truth / "truth.pt"),
+                              "--tile", "2048", "--out", str(tmp_path / "scale.json")])
+    assert scale.run(args) == 0
+    result = json.loads((tmp_path / "scale.json").read_text())
+    runs = result["runs"]
+    assert [r["setting"] for r in runs] == ["single process", "Ray, 1 worker", "Ray, 2 workers"]
+    assert result["tiles"] == 3 and all(r["same_detections"] for r in runs)
+    assert [len(r["peak_memory_mb"]) for r in runs] == [1, 1, 2] and runs[0]["ratio"] == 1.0
+    assert all(r["photos_per_s"] > 0 and r["overhead_s_per_photo"] >= 0 for r in runs)
 
 
 # --- bad input ---

@@ -94,7 +94,7 @@ class EmbedJob:
     def __init__(self, photos_dir, pose_file, python: str, checkpoint: str, tiles_dir=None,
                  settings: EmbedSettings = EmbedSettings(), scene_georef=None, block=None,
                  only_photos=None, store_dir=None, reuse: bool = True, area=None, scene_ground=None,
-                 ray: str | None = None, ray_threads: int | None = None):
+                 ray: str | None = None, ray_threads: int | None = None, locate_cells=None):
         """``scene_georef``: the frame the result will be placed into (checked against the pose
         file's before any detection); ``block``: the BlocksExchange block to read; ``only_photos``:
         the pose names to detect (all when None); ``store_dir``: where detections are kept photo by
@@ -104,7 +104,9 @@ class EmbedJob:
         ``scene_ground``: the ground of the meshes already in the scene (``height_at(xy)`` in the
         scene's local frame), used instead of reading ``tiles_dir``; ``ray``: the Ray cluster
         the worker fans the photos out to (``ray_cluster``'s addresses), ``ray_threads`` the CPU
-        threads of each of its actors."""
+        threads of each of its actors; ``locate_cells``: where this process can reach that cluster
+        too, how ground cells are located there (``ground_cells.locate_by_cells``' argument): the
+        signs are then located cell by cell as its tasks."""
         self.photos_dir = Path(photos_dir) if photos_dir else None
         self.pose_file = Path(pose_file) if pose_file else None
         self.tiles_dir = Path(tiles_dir) if tiles_dir else None
@@ -120,6 +122,7 @@ class EmbedJob:
         self.scene_ground = scene_ground
         self.ray, self.ray_threads = (ray or None), ray_threads
         self.cluster: dict | None = None   # the Ray cluster the worker drove (its hello's "cluster")
+        self.locate_cells = locate_cells
         self._area_corners = None   # the area in the pose file's frame, once the poses are read
         # What the run did, for reports and the headless summary.
         self.counts = {"photos": 0, "detected": 0, "kept": 0, "unreadable": 0, "detections": 0}
@@ -249,8 +252,15 @@ class EmbedJob:
             self._at("locate", done / max(total, 1), f"{stage} {done}/{total}")
             return not self._cancelled.is_set()
 
-        self.inventory = yield from self._in_thread(
-            lambda: locate_signs(self.poses, self.photos_dir, self.detections, settings, progress))
+        if self.locate_cells is None:
+            self.inventory = yield from self._in_thread(
+                lambda: locate_signs(self.poses, self.photos_dir, self.detections, settings, progress))
+        else:
+            from .ground_cells import DEFAULT_CELL_M, locate_by_cells
+
+            self.inventory = yield from self._in_thread(
+                lambda: locate_by_cells(self.poses, self.photos_dir, self.detections, settings, DEFAULT_CELL_M,
+                                        locate_cells=self.locate_cells, progress=progress))
         self.seconds["locate"] = time.monotonic() - started
         if self.area is not None:
             self._keep_inside_the_area()

@@ -167,9 +167,10 @@ def whole_photo_time(poses, photos, dets, gt_ids, max_pairs: int = 4, repeats: i
             "pairs": len(pairs), "s_per_sign": total / n_signs}
 
 
-def by_cells(poses, photos, dets, settings, ground, side_m: float, whole) -> dict:
+def by_cells(poses, photos, dets, settings, ground, side_m: float, whole, locate_cells=None) -> dict:
     """Localisation by ground cells of ``side_m`` against the ``whole`` inventory located at once:
-    how many signs come out the same (centre, normal, template, boxes), and the time."""
+    how many signs come out the same (centre, normal, template, boxes), and the time.
+    ``locate_cells``: how the cells are located (``locate_by_cells``; a cluster's tasks)."""
     from dataclasses import replace
 
     from roadsign_addon.core.ground_cells import ground_cells, locate_by_cells, ray_stretches
@@ -179,7 +180,7 @@ def by_cells(poses, photos, dets, settings, ground, side_m: float, whole) -> dic
     cells = ground_cells(ray_stretches(cameras, [d for d in dets if d.photo in cameras], ground,
                                        settings.association), side_m)
     start = time.perf_counter()
-    inv = locate_by_cells(poses, photos, dets, settings, side_m)
+    inv = locate_by_cells(poses, photos, dets, settings, side_m, locate_cells=locate_cells)
     seconds = time.perf_counter() - start
 
     def key(sign):
@@ -194,7 +195,7 @@ def by_cells(poses, photos, dets, settings, ground, side_m: float, whole) -> dic
 
 
 def run_benchmark(scene: Path, jitter_px: float = 2.0, drop: float = 0.05, seed: int = 0,
-                  repeats: int = 3, cells_m: float | None = None) -> dict:
+                  repeats: int = 3, cells_m: float | None = None, locate_cells=None) -> dict:
     from roadsign_addon.core.ground import read_mesh_ground
 
     scene = Path(scene)
@@ -215,7 +216,7 @@ def run_benchmark(scene: Path, jitter_px: float = 2.0, drop: float = 0.05, seed:
         scored["ms_per_sign"] = 1000 * float(np.median(times)) / max(len(inv.signs), 1)
         results[name] = scored
         if name == "ours" and cells_m:
-            results["cells"] = by_cells(poses, photos, dets, settings, ground, cells_m, inv)
+            results["cells"] = by_cells(poses, photos, dets, settings, ground, cells_m, inv, locate_cells)
             results["cells"]["seconds_whole"] = scored["seconds_total_median"]
     whole = whole_photo_time(poses, photos, dets, gt_ids, repeats=repeats)
     results["whole_photo_matching"] = whole
@@ -275,13 +276,23 @@ def add_arguments(parser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs (the median is reported)")
     parser.add_argument("--cells", type=float, metavar="SIDE_M",
                         help="also locate by ground cells of this side and compare with locating at once")
+    from roadsign_addon import ray_cluster
+
+    ray_cluster.add_arguments(parser, "with --cells, locate the cells as tasks;")
     parser.add_argument("--out", default="bench-localization.json", metavar="JSON")
 
 
 def run(args) -> int:
     from roadsign_addon.core.files import write_text_atomic
 
-    result = run_benchmark(args.scene, args.jitter, args.drop, args.seed, args.repeats, args.cells)
+    locate_cells = None
+    if args.ray:
+        from roadsign_addon.cell_tasks import locate_cells_on_ray
+        from roadsign_addon.ray_cluster import connect
+
+        connect(args.ray)
+        locate_cells = locate_cells_on_ray
+    result = run_benchmark(args.scene, args.jitter, args.drop, args.seed, args.repeats, args.cells, locate_cells)
     print(format_table(result))
     write_text_atomic(args.out, json.dumps(result, indent=1))
     print(f"-> {args.out}")
