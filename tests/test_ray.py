@@ -204,6 +204,7 @@ def test_roadsign_embed_on_the_cluster_places_the_signs_and_names_the_cluster(cl
     if not catalogue.TEMPLATES_BLEND.is_file():
         pytest.skip("templates.blend has not been built")
     out = tmp_path / "out" / "city-signs.blend"
+    out.parent.mkdir()
     done = subprocess.run([sys.executable, "-m", "roadsign_addon.cli", "embed", "--images", str(ci_scene / "photos"),
                            "--cameras", str(ci_scene / "cameras.xml"), "--tiles", str(ci_scene / "mesh"),
                            "--checkpoint", str(truth / "truth.pt"), "--python", sys.executable, "--tile", "2048",

@@ -34,7 +34,9 @@ from ..ray_cluster import ACTOR_THREADS
 
 RETRIES = 2                 # more tries of a photo whose actor died
 POLL_S = 0.2                # how often the driver looks for a cancel
-START_TIMEOUT_S = 600.0     # importing torch and loading the weights on a cold node
+# Importing torch and loading the weights on a cold node; less than the add-on waits for the
+# worker's hello (core.worker_client.HELLO_TIMEOUT_S), so that this message is the one it shows.
+START_TIMEOUT_S = 240.0
 _DONE = object()
 
 
