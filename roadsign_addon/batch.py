@@ -17,6 +17,7 @@ lies, so the same file works in both places.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import sys
@@ -181,20 +182,21 @@ def _embed(args, out: Path, inventory_path: Path, summary: dict):
             raise InputError(None, "--python", "no detector interpreter: none is set up for this Blender user "
                                                "(Set Up Detector in the add-on preferences) and none given; give "
                                                "--python PYTHON, an interpreter with torch")
-        ray_address, locate_cells = args.ray, None
-        if args.ray:
-            # This process joins the cluster too, to locate the ground cells as its tasks; the
-            # detector worker then joins it by its address (``local`` would start a second one).
+        ray_address, locate_cells, ground = args.ray, None, scene_ground(scene)
+        if args.ray and ground is None and importlib.util.find_spec("ray") is not None:
+            # This process joins the cluster too, to locate the ground cells as its tasks. (Under
+            # blender -b there is no Ray, and the ground of a scene's own meshes is Blender's:
+            # both locate here, the worker still detects on the cluster.)
             from .cell_tasks import locate_cells_on_ray
-            from .ray_cluster import connect
+            from .ray_cluster import connect, worker_address
 
-            ray_address, locate_cells = connect(args.ray).address, locate_cells_on_ray
+            ray_address, locate_cells = worker_address(args.ray, connect(args.ray)), locate_cells_on_ray
         settings = EmbedSettings(score_threshold=args.score_threshold, tile=args.tile, device=args.device,
                                  method="paper" if args.paper else "refined", place_doubtful=args.place_doubtful,
                                  max_unreadable=args.max_unreadable, style=args.style)
         job = EmbedJob(args.images, args.cameras, python, checkpoint, args.tiles, settings,
                        scene_georef=scene_georef, block=args.block, area=args.area,
-                       scene_ground=scene_ground(scene),
+                       scene_ground=ground,
                        store_dir=args.detections_dir or detections_folder(), reuse=args.resume,
                        ray=ray_address, ray_threads=args.ray_threads, locate_cells=locate_cells)
         shown = [None]

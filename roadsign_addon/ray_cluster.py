@@ -24,7 +24,8 @@ from .core.detector_env import RAY_REQUIREMENT
 from .core.errors import InputError
 
 CONNECT_TIMEOUT_S = 5.0
-DEFAULT_PORT = 6379
+DEFAULT_PORT = 6379              # a head node's own port
+CLIENT_PORT = 10001              # Ray Client's (ray://)
 ACTOR_THREADS = 4                 # CPU threads per detector actor on nodes without a GPU
 RAY_HELP = ("run on a Ray cluster: auto (RAY_ADDRESS, else the cluster last started here), local "
             "(a cluster of this machine alone) or the head node's HOST:PORT / ray://HOST:PORT")
@@ -64,13 +65,14 @@ def import_ray():
     return ray
 
 
-def head_address(address: str) -> str | None:
-    """``host:port`` (or ``ray://host:port``) of the cluster to join, or None for a local one."""
+def head_address(address: str) -> str:
+    """``host:port`` (or ``ray://host:port``) of the cluster to join, or ``local`` to start one
+    (``ray.init``'s own word for it: None would join a running cluster)."""
     address = (address or "").strip()
     if not address:
         raise InputError(None, "--ray", "no cluster address given (auto, local or HOST:PORT)")
     if address == "local":
-        return None
+        return "local"
     if address == "auto":
         found = os.environ.get("RAY_ADDRESS", "").strip()
         if not found:
@@ -86,10 +88,10 @@ def head_address(address: str) -> str | None:
 
 def check_reachable(address: str) -> None:
     """An InputError naming ``address`` unless something answers there within seconds."""
-    rest = address.split("://", 1)[-1]
+    scheme, _, rest = address.rpartition("://")
     host, _, port = rest.rpartition(":")
     if not host:
-        host, port = rest, str(DEFAULT_PORT)
+        host, port = rest, str(CLIENT_PORT if scheme == "ray" else DEFAULT_PORT)
     try:
         port_number = int(port)
     except ValueError:
@@ -103,6 +105,12 @@ def check_reachable(address: str) -> None:
                                         "node started (`ray start --head`) and the port open?") from None
 
 
+def worker_address(address: str, cluster: Cluster) -> str:
+    """The address another process of this machine joins ``cluster`` by, which this one reached as
+    ``address``: the one given, but for ``local``, which would start a cluster of its own."""
+    return cluster.address if address.strip() == "local" else address
+
+
 def connect(address: str, ship_code: bool = True) -> Cluster:
     """Join (or start, for ``local``) the cluster and describe it.
 
@@ -113,14 +121,14 @@ def connect(address: str, ship_code: bool = True) -> Cluster:
     ray = import_ray()
     if not ray.is_initialized():
         head = head_address(address)
-        if head is not None:
+        if head != "local":
             check_reachable(head)
         runtime_env = ({"py_modules": [str(PACKAGE_DIR)], "excludes": NOT_SHIPPED} if ship_code else None)
         try:
             ray.init(address=head, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env,
                      configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as e:
-            raise InputError(None, "--ray", f"cannot join the Ray cluster at {head or 'this machine'}: "
+            raise InputError(None, "--ray", f"cannot join the Ray cluster at {head}: "
                                             f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
     nodes = [{"ip": n["NodeManagerAddress"], "cpus": n["Resources"].get("CPU", 0.0),
               "gpus": n["Resources"].get("GPU", 0.0)} for n in ray.nodes() if n.get("Alive")]

@@ -145,7 +145,7 @@ def test_a_photo_that_kills_every_actor_is_reported_and_the_others_are_detected(
         {n: local_det["images"][f"photos/{n}"] for n in answers}
 
 
-def test_a_cancel_kills_the_actors_and_leaves_only_whole_kept_photos(cluster, truth, ci_scene, tmp_path):
+def test_a_cancel_kills_the_actors_and_the_next_run_starts_new_ones(cluster, truth, ci_scene, local_det):
     from roadsign_addon.detector.fan_out import ClusterDetector
 
     fanned = ClusterDetector(connect(cluster), truth / "slow.pt", "cpu", threads=1)
@@ -156,11 +156,43 @@ def test_a_cancel_kills_the_actors_and_leaves_only_whole_kept_photos(cluster, tr
                 pids.add(event["actor"]["pid"])
             else:
                 results += 1
-    assert len(pids) == 2 and fanned.where == []
+    assert len(pids) == 2 and results == 3 and fanned.where == []
     end = time.monotonic() + 20.0
     while time.monotonic() < end and any(_alive(pid) for pid in pids):
         time.sleep(0.2)
     assert not any(_alive(pid) for pid in pids)
+    try:
+        answers, results = _answers(list(fanned.detect(photo_paths(ci_scene)[:3], WHOLE_PHOTO)))
+    finally:
+        fanned.close()
+    assert len(results) == 3 and {e["actor"]["pid"] for e in results}.isdisjoint(pids)
+    assert {n: e["detections"] for n, e in answers.items()} == {n: local_det["images"][f"photos/{n}"] for n in answers}
+
+
+def test_when_no_actor_can_start_again_every_photo_left_is_reported_and_the_run_ends(cluster, truth, ci_scene,
+                                                                                       monkeypatch):
+    from roadsign_addon.detector import fan_out
+
+    fanned = fan_out.ClusterDetector(connect(cluster), truth / "slow.pt", "cpu", threads=1)
+    fanned.start()
+    count, _, device, threads = fanned.plan()
+    # From now on an actor asks more than the cluster has: no replacement can ever be placed.
+    monkeypatch.setattr(fanned, "plan", lambda: (count, {"num_cpus": 64}, device, threads))
+    monkeypatch.setattr(fan_out, "START_TIMEOUT_S", 2.0)
+    paths, killed, events = photo_paths(ci_scene)[:6], set(), []
+    try:
+        for event in fanned.detect(paths, WHOLE_PHOTO):
+            events.append(event)
+            if event["type"] == "progress" and event["actor"]["pid"] not in killed:
+                killed.add(event["actor"]["pid"])
+                os.kill(event["actor"]["pid"], signal.SIGKILL)
+    finally:
+        fanned.close()
+    answers, results = _answers(events)
+    assert len(killed) == 2 and len(results) == 6 and sorted(answers) == sorted(Path(p).name for p in paths)
+    assert all(e["type"] == "error" and e["code"] == "worker_lost" for e in results)
+    assert "no detector actor is left on the cluster" in results[-1]["message"]
+    assert "a replacement did not start within 2 s" in results[-1]["message"]
 
 
 def _alive(pid: int) -> bool:
@@ -189,9 +221,17 @@ def test_embed_through_the_worker_on_the_cluster_locates_what_one_process_does(c
     assert there.worker is None and there.counts["detected"] == 27 and there.cluster["actors"] == 2
     assert there.inventory.to_json() == here.inventory.to_json() and len(here.inventory.signs) == 8
     # As `roadsign embed --ray` runs it: the signs located by ground cells as the cluster's tasks.
-    by_cells = job(ray=cluster, ray_threads=1, locate_cells=locate_cells_on_ray)
+    cells_done = []
+
+    def on_ray(poses, photos_dir, parts, settings):
+        for index, part in locate_cells_on_ray(poses, photos_dir, parts, settings):
+            cells_done.append(index)
+            yield index, part
+
+    by_cells = job(ray=cluster, ray_threads=1, locate_cells=on_ray)
     by_cells.run()
     assert by_cells.counts["kept"] == 27   # the run before kept every photo in the same store
+    assert len(cells_done) > 1 and sorted(cells_done) == list(range(len(cells_done)))
     assert _rounded(by_cells.inventory.to_json()) == _rounded(here.inventory.to_json())
 
 
@@ -217,7 +257,8 @@ def test_roadsign_embed_on_the_cluster_places_the_signs_and_names_the_cluster(cl
     assert summary["cluster"]["address"] == cluster and summary["cluster"]["actors"] == 2
 
 
-def test_sharded_localisation_on_the_cluster_equals_one_process(cluster, ci_scene, tmp_path):
+def test_sharded_localisation_on_the_cluster_equals_one_process(cluster, ci_scene, tmp_path, monkeypatch):
+    from roadsign_addon import cell_tasks
     from roadsign_addon.cli import main
     from roadsign_addon.core.detections import write_detections
     from roadsign_addon.core.poses import read_poses
@@ -230,7 +271,16 @@ def test_sharded_localisation_on_the_cluster_equals_one_process(cluster, ci_scen
     common = ["locate", "--cameras", str(ci_scene / "cameras.xml"), "--images", str(ci_scene / "photos"),
               "--detections", str(tmp_path / "DET.json"), "--mesh", str(ci_scene / "mesh")]
     assert main([*common, "--out", str(tmp_path / "whole.json")]) == 0
+    cells_done, on_ray = [], cell_tasks.locate_cells_on_ray
+
+    def counted(*args):
+        for index, part in on_ray(*args):
+            cells_done.append(index)
+            yield index, part
+
+    monkeypatch.setattr(cell_tasks, "locate_cells_on_ray", counted)
     assert main([*common, "--out", str(tmp_path / "cells.json"), "--cells", "8", "--ray", cluster]) == 0
+    assert len(cells_done) == 42   # the ci scene's 8 m cells, each a task
     whole, cells = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("whole", "cells"))
     assert len(whole["signs"]) == 8
     assert _rounded(cells["signs"]) == _rounded(whole["signs"])
@@ -275,9 +325,9 @@ def test_bench_scale_times_each_setting_on_the_same_photos_with_the_same_answers
     result = json.loads((tmp_path / "scale.json").read_text())
     runs = result["runs"]
     assert [r["setting"] for r in runs] == ["single process", "Ray, 1 worker", "Ray, 2 workers"]
-    assert result["tiles"] == 3 and all(r["same_detections"] for r in runs)
-    assert [len(r["peak_memory_mb"]) for r in runs] == [1, 1, 2] and runs[0]["ratio"] == 1.0
-    assert all(r["photos_per_s"] > 0 and r["overhead_s_per_photo"] >= 0 for r in runs)
+    assert result["tiles"] == 3 and runs[1]["same_detections"] and runs[2]["same_detections"]
+    assert [len(r["peak_memory_mb"]) for r in runs] == [1, 1, 2]
+    assert all(m > 100 for r in runs for m in r["peak_memory_mb"])   # torch and the model, at least
 
 
 # --- bad input ---

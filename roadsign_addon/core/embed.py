@@ -425,7 +425,8 @@ class EmbedJob:
                     self.counts["detected"] += 1
                     answered += 1
                 elif kind == "error" and event.get("code") in PHOTO_SKIPPED and event.get("path") in by_path:
-                    self._skip(by_path[event["path"]].name, event["path"], event.get("message", ""))
+                    self._skip(by_path[event["path"]].name, event["path"], event.get("message", ""),
+                               read=event["code"] == "unreadable_photo")
                     answered += 1
                 elif kind == "error":
                     raise InputError(event.get("path"), None, _photo_error(event))
@@ -447,9 +448,10 @@ class EmbedJob:
                 return
         store.put(key, name, detections)
 
-    def _skip(self, name: str, path, why: str) -> None:
+    def _skip(self, name: str, path, why: str, read: bool = True) -> None:
+        """Skip a photo that cannot be read (or, ``read`` False, detected: its actors died)."""
         self.counts["unreadable"] += 1
-        self.unreadable.append({"photo": name, "path": os.fspath(path), "reason": why})
+        self.unreadable.append({"photo": name, "path": os.fspath(path), "reason": why, "read": read})
 
     def _check_unreadable(self) -> None:
         """Unreadable photos are skipped and named; too many of them fail the run."""
@@ -457,11 +459,12 @@ class EmbedJob:
         if not n:
             return
         names = ", ".join(u["photo"] for u in self.unreadable[:5]) + (f" and {n - 5} more" if n > 5 else "")
+        what = "read" if all(u["read"] for u in self.unreadable) else "read or detected"
         if n / total > self.settings.max_unreadable:
-            raise InputError(self.photos_dir, None, f"{n} of {total} photos cannot be read ({names}), more "
+            raise InputError(self.photos_dir, None, f"{n} of {total} photos cannot be {what} ({names}), more "
                              f"than the {100 * self.settings.max_unreadable:.0f} % a run may skip; first: "
                              f"{self.unreadable[0]['reason']}")
-        self.notes.append(f"{n} of {total} photos could not be read and were skipped: {names}")
+        self.notes.append(f"{n} of {total} photos could not be {what} and were skipped: {names}")
 
     def to_place(self):
         """The inventory Detect & Embed places: without the doubtful signs unless the settings

@@ -37,6 +37,7 @@ POLL_S = 0.2                # how often the driver looks for a cancel
 # Importing torch and loading the weights on a cold node; less than the add-on waits for the
 # worker's hello (core.worker_client.HELLO_TIMEOUT_S), so that this message is the one it shows.
 START_TIMEOUT_S = 240.0
+PING_S = 10.0               # a live actor answers describe() at once
 _DONE = object()
 
 
@@ -133,16 +134,22 @@ def _node_ip() -> str:
 
 class ClusterDetector:
     """The driver's side: actors on ``cluster`` (a ``ray_cluster.Cluster``), photos handed out,
-    answers streamed back. ``detect()`` may be called again; ``close()`` frees the actors."""
+    answers streamed back. ``detect()`` may be called again (the actors are kept, dead ones
+    replaced); ``close()`` frees them."""
 
     def __init__(self, cluster, checkpoint, device: str = "auto", threads: int | None = None,
                  actors: int | None = None, retries: int = RETRIES):
         self.cluster, self.checkpoint, self.device = cluster, os.fspath(checkpoint), device
         self.threads, self.wanted, self.retries = threads, actors, int(retries)
         self._weights = None
-        self._actors: list = []
-        self.where: list[dict] = []     # each started actor's describe()
+        self._actors: dict = {}         # actor handle -> its describe(), for every ready actor
         self.lost = 0                   # actors that died during runs
+        self.problem = ""               # why the last actor given up on could not detect
+
+    @property
+    def where(self) -> list[dict]:
+        """Each ready actor's ``describe()``."""
+        return list(self._actors.values())
 
     # --- actors ---
 
@@ -158,70 +165,95 @@ class ClusterDetector:
         count = self.wanted or max(1, sum(int(n["cpus"]) // threads for n in self.cluster.nodes))
         return count, {"num_cpus": threads}, "cpu", threads
 
-    def _new_actor(self):
+    def _spawn(self):
+        """A new actor, starting (not waited for)."""
         import ray
 
-        count, resources, device, threads = self.plan()
+        _, resources, device, threads = self.plan()
         if self._weights is None:
             try:
                 self._weights = ray.put(Path(self.checkpoint).read_bytes())
             except OSError as e:
                 raise InputError(self.checkpoint, None, f"cannot be read ({e.strerror or e})") from None
-        remote = ray.remote(**resources)(PhotoDetector)
-        return remote.remote(self._weights, device, threads)
+        return ray.remote(**resources)(PhotoDetector).remote(self._weights, device, threads)
 
-    def start(self) -> list[dict]:
-        """Start the actors and wait until each has loaded the weights; an InputError naming the
-        node where one cannot."""
+    def _drop(self, actor) -> None:
+        """Forget ``actor`` and make sure it is gone (an actor Ray calls unavailable may still
+        hold its GPU)."""
         import ray
 
-        count = self.plan()[0]
-        self._actors = [self._new_actor() for _ in range(count)]
-        refs = [a.describe.remote() for a in self._actors]
-        ready, waiting = ray.wait(refs, num_returns=len(refs), timeout=START_TIMEOUT_S)
-        if waiting:
-            self.close()
-            raise InputError(None, "--ray", f"{len(waiting)} of {count} detector actors did not start within "
-                             f"{START_TIMEOUT_S:.0f} s on the cluster at {self.cluster.address} (it has "
-                             f"{self.cluster.cpus} CPUs, {self.cluster.gpus} GPUs; each actor asks "
-                             f"{self.plan()[1]})")
+        self._actors.pop(actor, None)
         try:
-            self.where = ray.get(refs)
-        except ray.exceptions.RayActorError as e:
-            self.close()
-            raise InputError(None, "--ray", f"a detector actor failed to start: {_first_line(e)}") from None
+            ray.kill(actor)
+        except Exception:   # already gone
+            pass
+
+    def _ready(self, actors: list, timeout: float) -> int:
+        """Wait up to ``timeout`` for ``actors`` to report; the ready ones join, the rest are
+        dropped. How many did not report in time."""
+        import ray
+
+        if not actors:
+            return 0
+        refs = {a.describe.remote(): a for a in actors}
+        ready, late = ray.wait(list(refs), num_returns=len(refs), timeout=timeout)
+        for ref in ready:
+            try:
+                self._actors[refs[ref]] = ray.get(ref)
+            except ray.exceptions.RayActorError:
+                self._drop(refs[ref])
+        for ref in late:
+            self._drop(refs[ref])
+        return len(late)
+
+    def start(self) -> list[dict]:
+        """Top the actors up to the plan (live ones kept, dead ones dropped) and wait until each
+        has loaded the weights; an InputError naming the node where one cannot, or where none
+        starts in time."""
+        count, resources = self.plan()[:2]
+        kept = list(self._actors)
+        self._actors = {}
+        self._ready(kept, PING_S)
+        new = [self._spawn() for _ in range(max(0, count - len(self._actors)))]
+        late = self._ready(new, START_TIMEOUT_S) if new else 0
         for w in self.where:
             if w["problem"]:
                 self.close()
                 raise InputError(None, f"node {w['ip']} ({w['node']})", w["problem"])
+        if late and not self._actors:
+            raise InputError(None, "--ray", f"no detector actor started within {START_TIMEOUT_S:.0f} s on the "
+                             f"cluster at {self.cluster.address} ({self.cluster.cpus} CPUs, {self.cluster.gpus} "
+                             f"GPUs; each actor asks {resources})")
         return self.where
+
+    def _unreadable(self, actor, paths) -> list[tuple[str, str]]:
+        import ray
+
+        return ray.get(actor.unreadable.remote(list(paths)))
 
     def check_photos(self, paths: list[str]) -> None:
         """An InputError naming the node and the photo, where a node that detects cannot read one."""
         import ray
 
         one_per_node = {}
-        for actor, w in zip(self._actors, self.where):
+        for actor, w in self._actors.items():
             one_per_node.setdefault(w["ip"], (actor, w))
-        checks = {ip: actor.unreadable.remote(list(paths)) for ip, (actor, _) in one_per_node.items()}
-        for ip, ref in checks.items():
-            bad = ray.get(ref)
+        for ip, (actor, w) in one_per_node.items():
+            try:
+                bad = self._unreadable(actor, paths)
+            except ray.exceptions.RayActorError:   # died since: the run goes on without it
+                self._drop(actor)
+                continue
             if bad:
                 path, why = bad[0]
                 more = f" (and {len(bad) - 1} more photos)" if len(bad) > 1 else ""
-                raise InputError(path, f"node {ip} ({one_per_node[ip][1]['node']})",
+                raise InputError(path, f"node {ip} ({w['node']})",
                                  f"{why} there{more}: the photos must be at the same path on every node")
 
     def close(self) -> None:
         """Kill the actors (any photo they hold is dropped unanswered)."""
-        import ray
-
-        for actor in self._actors:
-            try:
-                ray.kill(actor)
-            except Exception:   # already gone
-                pass
-        self._actors, self.where = [], []
+        for actor in list(self._actors):
+            self._drop(actor)
 
     # --- photos ---
 
@@ -232,11 +264,12 @@ class ClusterDetector:
         import ray
 
         paths = [os.fspath(p) for p in paths]
-        if not self._actors:
-            self.start()
+        self.start()
         self.check_photos(paths)
+        nodes_checked = {w["ip"] for w in self.where}
         waiting = deque((p, 0) for p in paths)
         running: dict = {}                  # streaming generator -> (actor, path, tries)
+        starting: dict = {}                 # describe() of a replacement -> (actor, when asked)
         idle = list(self._actors)
         budget = len(self._actors) * (self.retries + 1)   # replacements before the run gives up
         try:
@@ -246,26 +279,37 @@ class ClusterDetector:
                 while idle and waiting:
                     actor, (path, tries) = idle.pop(), waiting.popleft()
                     running[actor.detect.options(num_returns="streaming").remote(path, settings)] = (actor, path, tries)
-                if not running:
-                    raise InputError(None, "--ray", f"the cluster at {self.cluster.address} lost every detector "
-                                                    f"actor; {len(waiting)} photos were not detected")
-                ready, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
-                for gen in ready:
-                    actor, path, tries = running[gen]
+                if not running and not starting:
+                    # Every actor is gone and none is coming: the rest cannot be detected.
+                    why = f"no detector actor is left on the cluster at {self.cluster.address}" + \
+                          (f" ({self.problem})" if self.problem else "")
+                    while waiting:
+                        path, tries = waiting.popleft()
+                        yield {"type": "error", "code": "worker_lost", "tries": tries, "photo": Path(path).name,
+                               "path": path, "message": f"{Path(path).name}: {why}"}
+                    break
+                ready, _ = ray.wait([*running, *starting], num_returns=1, timeout=POLL_S)
+                for ref in ready:
+                    if ref in starting:
+                        actor = starting.pop(ref)[0]
+                        if self._joined(actor, ref, paths, nodes_checked):
+                            idle.append(actor)
+                        continue
+                    actor, path, tries = running[ref]
                     name = Path(path).name
                     try:
-                        event = ray.get(next(gen))
+                        event = ray.get(next(ref))
                     except StopIteration:
                         event = {"type": "error", "code": "internal", "message": f"{name}: the actor gave no answer"}
                     except ray.exceptions.RayActorError as e:
-                        del running[gen]
+                        del running[ref]
                         self.lost += 1
-                        self._actors.remove(actor)
+                        self._drop(actor)
+                        self.problem = f"the last died: {_first_line(e)}"
                         if budget > 0:
                             budget -= 1
-                            fresh = self._new_actor()
-                            self._actors.append(fresh)
-                            idle.append(fresh)
+                            fresh = self._spawn()
+                            starting[fresh.describe.remote()] = (fresh, time.monotonic())
                         if tries < self.retries:
                             waiting.appendleft((path, tries + 1))
                         else:
@@ -274,14 +318,44 @@ class ClusterDetector:
                                                             f"{tries + 1} tries ({_first_line(e)})"}
                         continue
                     if event["type"] != "progress":
-                        del running[gen]
+                        del running[ref]
                         idle.append(actor)
                         event["tries"] = tries + 1
                     yield {**event, "photo": name, "path": path}
+                # A replacement that cannot start (its node gone for good, the cluster full) is
+                # given up on, so that a run never waits for it forever.
+                for ref, (actor, asked) in list(starting.items()):
+                    if time.monotonic() - asked > START_TIMEOUT_S:
+                        del starting[ref]
+                        self._drop(actor)
+                        self.problem = f"a replacement did not start within {START_TIMEOUT_S:.0f} s"
         except BaseException:
             # A cancel, an error, or a caller that stopped reading: what the actors hold is dropped.
             self.close()
             raise
+        finally:
+            for actor, _ in starting.values():
+                self._drop(actor)
+
+    def _joined(self, actor, describe_ref, paths, nodes_checked: set) -> bool:
+        """Whether a replacement that reported can detect: loaded, and on a node that reads the
+        photos (checked once per node). One that cannot is dropped and its reason kept."""
+        import ray
+
+        try:
+            where = ray.get(describe_ref)
+            if where["problem"]:
+                self.problem = f"node {where['ip']}: {where['problem']}"
+            elif where["ip"] not in nodes_checked and (bad := self._unreadable(actor, paths)):
+                self.problem = f"node {where['ip']} cannot read {bad[0][0]} ({bad[0][1]})"
+            else:
+                nodes_checked.add(where["ip"])
+                self._actors[actor] = where
+                return True
+        except ray.exceptions.RayActorError as e:
+            self.problem = f"a replacement died as it started: {_first_line(e)}"
+        self._drop(actor)
+        return False
 
 
 def _first_line(error: BaseException) -> str:

@@ -60,10 +60,11 @@ driver (``detector/fan_out.py``): its hello says ``"device": "ray"`` and adds ``
 {"address", "nodes", "cpus", "gpus", "actors", "devices"}``; a cluster it cannot use is a
 first-line ``{"type": "error", "code": "bad_cluster", ...}`` (exit status 2). Photos are
 detected several at once, so their events interleave (each names its photo); progress events
-add ``"actor": {"node", "ip", "pid", "device"}``, results add ``"seconds"`` (the actor's time) and
-``"tries"``. Two more codes: ``worker_lost``, a photo whose actor died on every try (the request
-goes on), and ``bad_cluster``, a request the cluster cannot take (a node that cannot read a
-photo: nothing of it was detected; its ``done`` follows).
+add ``"actor": {"node", "ip", "pid", "device"}``, results add ``"actor"``, ``"seconds"`` (the
+actor's time), ``"peak_rss_mb"`` (its process's peak memory) and ``"tries"``. Two more codes:
+``worker_lost``, a photo whose actor died on every try, or left when no actor is (the request
+goes on), and ``bad_cluster``, a request the cluster cannot take or failed (a node that cannot
+read a photo, found before any is detected; the cluster's own failure); its ``done`` follows.
 
 A cancel stops its request at the next tile boundary, or before it starts when it waits; the
 answer is ``{"type": "cancelled", "id": ...}`` instead of ``done``. A cancel for a request that
@@ -297,6 +298,12 @@ def run_detect(request: dict, detector, channel: Channel, requests: Requests) ->
             return
         except InputError as e:   # the cluster cannot take the request (a node that cannot read a photo)
             channel.error("bad_cluster", str(e), rid)
+        except Exception as e:    # the cluster failed in a way of its own: this request ends, the worker stays
+            if not isinstance(detector, ClusterDetector):
+                raise
+            log(f"request {rid!r}:\n{traceback.format_exc()}")
+            detector.close()
+            channel.error("bad_cluster", f"the Ray cluster failed: {type(e).__name__}: {e}", rid)
         channel.send({"type": "done", "id": rid})
     finally:
         requests.finish(rid)
