@@ -4,14 +4,13 @@ The poses and the localisation settings (the ground with its tile index among th
 object store once and every task reads them from there; a task gets only its own cell's
 detections and reads its photos from the same path as the driver. Results come back as tasks
 finish and ``locate_by_cells`` gathers them in cell order, so the inventory is the one of a
-single process. A cancel (Ctrl-C, or the progress callback) cancels the tasks not yet done.
+single process. A cancel (Ctrl-C, or the progress callback as a cell finishes) cancels the tasks
+not yet done.
 """
 
 from __future__ import annotations
 
 from .ray_cluster import import_ray
-
-POLL_S = 0.2
 
 
 def _locate_cell(poses, photos_dir, detections, settings):
@@ -29,7 +28,7 @@ def locate_cells_on_ray(poses, photos_dir, parts, settings):
     pending = {task.remote(poses_ref, str(photos_dir), part, settings_ref): k for k, part in enumerate(parts)}
     try:
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
+            done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
                 index = pending.pop(ref)
                 try:
