@@ -10,8 +10,11 @@ streaming generator).
 Faults: a photo whose actor dies mid-photo (a killed process, a lost node) goes back to the
 front of the queue for another actor, at most ``retries`` more times, and the dead actor is
 replaced; a photo answers once, so nothing is counted twice. A photo that fails on every try is
-answered with an error (code ``worker_lost``), and the run goes on. A cancel kills the actors at
-once (their photos are simply not answered) and the next run starts new ones.
+answered with an error (code ``worker_lost``), and the run goes on. A replacement works only once
+it has reported (and its node reads the photos); one that cannot start within
+``START_TIMEOUT_S`` (its node gone, the cluster full) is given up on, and when no actor is left
+the photos still waiting are answered ``worker_lost`` too: a run always ends. A cancel kills the
+actors at once (their photos are simply not answered) and the next run starts new ones.
 
 Before any photo is handed out every actor reports where it runs and whether its node could load
 torch and the weights, and one actor on each node checks that the node can read every photo: a
