@@ -257,6 +257,17 @@ def test_roadsign_embed_on_the_cluster_places_the_signs_and_names_the_cluster(cl
     assert summary["cluster"]["address"] == cluster and summary["cluster"]["actors"] == 2
 
 
+def test_check_detector_checks_the_cluster_and_its_result_holds_for_that_cluster_only(cluster, truth, tmp_path):
+    from roadsign_addon.core.detector_check import check_detector, last_check, save_check
+
+    result = check_detector(sys.executable, str(truth / "truth.pt"), "cpu", tile=256, ray=cluster, ray_threads=1)
+    assert result.device == "ray" and result.cluster["actors"] == 2 and result.cluster["devices"] == ["cpu"]
+    assert result.summary().startswith(f"Ray cluster at {cluster}: 2 actors on cpu, 1 nodes, 2 CPUs, 0 GPUs, ")
+    save_check(tmp_path, result, "1.0", cluster)
+    assert last_check(tmp_path, sys.executable, str(truth / "truth.pt"), "1.0", cluster)["cluster"]["actors"] == 2
+    assert last_check(tmp_path, sys.executable, str(truth / "truth.pt"), "1.0") is None   # not checked without it
+
+
 def test_sharded_localisation_on_the_cluster_equals_one_process(cluster, ci_scene, tmp_path, monkeypatch):
     from roadsign_addon import cell_tasks
     from roadsign_addon.cli import main

@@ -152,11 +152,9 @@ def job_for_scene(context, python: str = "", checkpoint: str = ""):
         job.only_photos = selected_photo_names(context)
     if settings.area is not None:
         job.area = area_of(settings.area, job.scene_georef)
-    from .preferences import addon_preferences
+    from .detector_setup import cluster_preferences
 
-    prefs = addon_preferences(context)
-    if prefs is not None and prefs.ray_cluster.strip():
-        job.ray, job.ray_threads = prefs.ray_cluster.strip(), prefs.ray_threads
+    job.ray, job.ray_threads = cluster_preferences(context)
     return job
 
 

@@ -177,11 +177,19 @@ class CheckRun(_PreferencesRun):
         _PreferencesRun.current = None
 
 
+def cluster_preferences(context) -> tuple[str | None, int | None]:
+    """``(Ray cluster address, threads per actor)`` from the preferences; ``(None, None)`` for none."""
+    prefs = addon_preferences(context)
+    if prefs is None or not prefs.ray_cluster.strip():
+        return None, None
+    return prefs.ray_cluster.strip(), prefs.ray_threads
+
+
 def report_check(check: DetectorCheck, report) -> set:
     if check.error is not None:
         report({'ERROR'}, f"Check Detector: {check.error}")
         return {'CANCELLED'}
-    save_check(detector_home(), check.result, extension_version())
+    save_check(detector_home(), check.result, extension_version(), check.ray or "")
     report({'INFO'}, f"Check Detector: {check.result.summary()}")
     return {'FINISHED'}
 
@@ -268,7 +276,8 @@ class ROADSIGN_OT_check_detector(TimerOperator, bpy.types.Operator):
         job = getattr(context.scene, "roadsign_job", None) if context.scene else None
         tile = job.tile if job is not None else 1024
         device = job.device if job is not None else "auto"
-        return DetectorCheck(detector.python, detector.checkpoint, device, tile)
+        ray, threads = cluster_preferences(context)
+        return DetectorCheck(detector.python, detector.checkpoint, device, tile, ray, threads)
 
     def execute(self, context):
         check = self._check(context)
@@ -310,7 +319,8 @@ def draw_detector_settings(prefs, layout, context) -> None:
     else:
         box.label(text=detector.problem, icon='ERROR')
     box.label(text=f"Environment: {status.message}", icon='CHECKMARK' if status.ready else 'INFO')
-    checked = (last_check(home, detector.python, detector.checkpoint, extension_version())
+    checked = (last_check(home, detector.python, detector.checkpoint, extension_version(),
+                          cluster_preferences(context)[0] or "")
                if detector.problem is None else None)
     if checked is not None:
         box.label(text=f"Checked {checked.get('checked', '')}: {checked.get('summary', '')}", icon='CHECKMARK')

@@ -31,17 +31,21 @@ class CheckResult:
     tile_seconds: float         # one tile, request sent to done (the model loaded already)
     start_seconds: float        # process start to handshake (importing torch, loading weights)
     detections: int
+    cluster: dict | None = None  # the hello's "cluster" where the worker drives a Ray cluster
 
     def summary(self) -> str:
         kwargs = self.model.get("kwargs", {})
         model = "-".join(str(kwargs[k]) for k in ("variant", "depth") if k in kwargs) or self.model.get("builder", "?")
-        return (f"{self.device}, {model}, classes {', '.join(self.model.get('classes', []))}; "
+        c = self.cluster
+        where = (f"Ray cluster at {c.get('address')}: {c.get('actors')} actors on {'/'.join(c.get('devices', []))}, "
+                 f"{c.get('nodes')} nodes, {c.get('cpus')} CPUs, {c.get('gpus')} GPUs" if c else self.device)
+        return (f"{where}, {model}, classes {', '.join(self.model.get('classes', []))}; "
                 f"one {self.tile_px} px tile in {self.tile_seconds:.2f} s (started in {self.start_seconds:.1f} s)")
 
     def to_json(self) -> dict:
         return {"python": self.python, "checkpoint": self.checkpoint, "device": self.device, "model": self.model,
                 "tile_px": self.tile_px, "tile_seconds": self.tile_seconds, "start_seconds": self.start_seconds,
-                "detections": self.detections, "summary": self.summary(),
+                "detections": self.detections, "cluster": self.cluster, "summary": self.summary(),
                 "checked": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
 
@@ -61,8 +65,11 @@ def _test_tile(folder: Path, side: int) -> Path:
 class DetectorCheck:
     """One check in stages: ``step()`` returns True once finished (``result`` or ``error`` set)."""
 
-    def __init__(self, python: str, checkpoint: str, device: str = "auto", tile: int = 1024):
+    def __init__(self, python: str, checkpoint: str, device: str = "auto", tile: int = 1024,
+                 ray: str | None = None, ray_threads: int | None = None):
+        """``ray``: the Ray cluster the worker drives (``ray_cluster``'s addresses), checked too."""
         self.python, self.checkpoint, self.device, self.tile = python, checkpoint, device, tile
+        self.ray, self.ray_threads = ray or None, ray_threads
         self.result: CheckResult | None = None
         self.error: WorkerError | None = None
         self.stage = "starting the detector"
@@ -86,7 +93,7 @@ class DetectorCheck:
 
     def _advance(self, wait: float) -> bool:
         if self._worker is None:
-            self._worker = DetectorWorker(self.python, self.checkpoint, self.device)
+            self._worker = DetectorWorker(self.python, self.checkpoint, self.device, self.ray, self.ray_threads)
             return False
         if self._request is None:
             if not self._worker.ready(wait):
@@ -106,7 +113,7 @@ class DetectorCheck:
                 info = self._worker.info
                 self.result = CheckResult(self.python, self.checkpoint, info.get("device", "?"), info.get("model") or {},
                                           self.tile, time.monotonic() - self._sent_at,
-                                          self._hello_at - self._started, self._detections)
+                                          self._hello_at - self._started, self._detections, info.get("cluster"))
                 self.close()
                 return True
         return False
@@ -118,9 +125,9 @@ class DetectorCheck:
 
 
 def check_detector(python: str, checkpoint: str, device: str = "auto", tile: int = 1024,
-                   timeout: float = 600.0) -> CheckResult:
+                   timeout: float = 600.0, ray: str | None = None, ray_threads: int | None = None) -> CheckResult:
     """Run a check to its end; a WorkerError when the detector does not work."""
-    check = DetectorCheck(python, checkpoint, device, tile)
+    check = DetectorCheck(python, checkpoint, device, tile, ray, ray_threads)
     end = time.monotonic() + timeout
     while not check.step(0.5):
         if time.monotonic() > end:
@@ -131,33 +138,37 @@ def check_detector(python: str, checkpoint: str, device: str = "auto", tile: int
     return check.result
 
 
-def _checked_what(python: str, checkpoint: str, extension_version: str) -> dict:
+def _checked_what(python: str, checkpoint: str, extension_version: str, ray: str = "") -> dict:
     """What a check's result holds for: the interpreter, the weights file as it is now (a new
-    release ships new weights at the same path) and the extension's version."""
+    release ships new weights at the same path), the extension's version and the Ray cluster
+    (none: "")."""
     try:
         stat = os.stat(checkpoint)
         weights = [stat.st_size, stat.st_mtime_ns]
     except OSError:
         weights = None
-    return {"python": python, "checkpoint": checkpoint, "weights_file": weights, "extension_version": extension_version}
+    return {"python": python, "checkpoint": checkpoint, "weights_file": weights, "extension_version": extension_version,
+            "ray": ray or ""}
 
 
-def save_check(home: str | os.PathLike, result: CheckResult, extension_version: str) -> None:
+def save_check(home: str | os.PathLike, result: CheckResult, extension_version: str, ray: str = "") -> None:
     from .files import write_text_atomic
 
     Path(home).mkdir(parents=True, exist_ok=True)
-    record = {**result.to_json(), **_checked_what(result.python, result.checkpoint, extension_version)}
+    record = {**result.to_json(), **_checked_what(result.python, result.checkpoint, extension_version, ray)}
     write_text_atomic(Path(home) / CHECK_NAME, json.dumps(record, indent=1))
 
 
-def last_check(home: str | os.PathLike, python: str, checkpoint: str, extension_version: str) -> dict | None:
-    """The saved result of the last check, if it was of this interpreter, these weights and this
-    version of the extension (after an upgrade, the detector is to be checked again)."""
+def last_check(home: str | os.PathLike, python: str, checkpoint: str, extension_version: str,
+               ray: str = "") -> dict | None:
+    """The saved result of the last check, if it was of this interpreter, these weights, this
+    version of the extension (after an upgrade, the detector is to be checked again) and this
+    Ray cluster."""
     try:
         saved = json.loads((Path(home) / CHECK_NAME).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
     if not isinstance(saved, dict):
         return None
-    now = _checked_what(python, checkpoint, extension_version)
+    now = _checked_what(python, checkpoint, extension_version, ray)
     return saved if all(saved.get(k) == v for k, v in now.items()) else None
