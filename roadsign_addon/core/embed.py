@@ -407,7 +407,9 @@ class EmbedJob:
         paths = [files[c.name] for c in cameras]
         by_path = {os.fspath(p): c for p, c in zip(paths, cameras)}
         self._request = self.worker.detect(paths, self.settings.worker_options())
-        self._at("detect", 0.0, f"detecting signs in {len(paths)} photos")
+        where = (f" on the Ray cluster at {self.cluster['address']} ({self.cluster['actors']} detectors)"
+                 if self.cluster else "")
+        self._at("detect", 0.0, f"detecting signs in {len(paths)} photos{where}")
         yield
         answered = 0
         while not self._request.finished:
