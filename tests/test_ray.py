@@ -17,6 +17,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from roadsign_addon.core.detection_store import file_key
 from roadsign_addon.core.errors import InputError
 from roadsign_addon.detector import inference
 from roadsign_addon.detector.inference import TileSettings
@@ -124,6 +125,7 @@ def test_a_photo_whose_actor_is_killed_mid_photo_is_detected_again_once(cluster,
     assert answers["013_north.jpg"]["tries"] == 2 and answers["013_north.jpg"]["actor"]["pid"] != killed
     for name, event in answers.items():
         assert event["detections"] == local_det["images"][f"photos/{name}"], name
+        assert event["photo_key"] == file_key(ci_scene / "photos" / name)   # hashed on the node
 
 
 def test_a_photo_that_kills_every_actor_is_reported_and_the_others_are_detected(cluster, truth, ci_scene,

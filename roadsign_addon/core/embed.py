@@ -423,7 +423,7 @@ class EmbedJob:
                     cam = by_path[event["path"]]
                     self._add_detections(cam, event, self.checkpoint)
                     if store is not None:
-                        self._keep(store, cam.name, files[cam.name], event["detections"])
+                        self._keep(store, cam.name, files[cam.name], event["detections"], event.get("photo_key"))
                     self.counts["detected"] += 1
                     answered += 1
                 elif kind == "error" and event.get("code") in PHOTO_SKIPPED and event.get("path") in by_path:
@@ -438,11 +438,12 @@ class EmbedJob:
         self.worker.close()
         self.worker = None
 
-    def _keep(self, store, name: str, path, detections) -> None:
-        """Keep a photo's answer in the store (its key from the look-up, else hashed now)."""
+    def _keep(self, store, name: str, path, detections, key: str | None = None) -> None:
+        """Keep a photo's answer in the store (its key from the look-up, or the one a cluster's
+        actor hashed, else hashed now)."""
         from .detection_store import file_key
 
-        key = self._keys.get(name)
+        key = self._keys.get(name) or key
         if key is None:
             try:
                 key = self._keys[name] = file_key(path)

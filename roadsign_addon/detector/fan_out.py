@@ -32,6 +32,7 @@ from collections import deque
 from pathlib import Path
 from typing import Callable, Iterator
 
+from ..core.detection_store import file_key
 from ..core.errors import InputError
 from ..ray_cluster import ACTOR_THREADS
 
@@ -92,8 +93,8 @@ class PhotoDetector:
 
     def detect(self, path: str, settings):
         """Stream ``progress`` events, then the photo's ``result`` or ``error`` (worker protocol,
-        without ids; the result with ``seconds``, this actor's time on it, and ``peak_rss_mb``, its
-        process's peak memory so far)."""
+        without ids; the result with ``seconds``, this actor's time on it, ``peak_rss_mb``, its
+        process's peak memory so far, and ``photo_key``, the photo's key in the detection store)."""
         from .worker import detect_outcome
 
         if self.detector is None:
@@ -108,8 +109,15 @@ class PhotoDetector:
             started = time.perf_counter()
             try:
                 outcome = detect_outcome(self.detector, path, settings, progress)
-                events.put({**outcome, "seconds": round(time.perf_counter() - started, 4), "actor": self.where,
-                            "peak_rss_mb": peak_rss_mb()})
+                seconds = round(time.perf_counter() - started, 4)
+                if outcome["type"] == "result":
+                    # The detection store's key, hashed here where the photo was just read, so
+                    # that the driver never reads the photos itself.
+                    try:
+                        outcome["photo_key"] = file_key(path)
+                    except InputError:
+                        pass
+                events.put({**outcome, "seconds": seconds, "actor": self.where, "peak_rss_mb": peak_rss_mb()})
             finally:
                 events.put(_DONE)
 

@@ -353,7 +353,9 @@ def run(args) -> int:
                                            detection_store.detection_options(settings.tile, settings.overlap,
                                                                              settings.score_threshold))
     key_of = dict(zip(paths, keys))
-    photo_keys = {p: detection_store.file_key(p) for p in paths}
+    # Only a resumed run reads every photo first, to look its answer up (on a cluster the actors
+    # hash what they detect; here each photo is hashed once it is answered).
+    photo_keys = {p: detection_store.file_key(p) for p in paths} if args.resume else {}
     images: dict[str, list] = {}
     if args.resume:
         for p in paths:
@@ -375,7 +377,8 @@ def run(args) -> int:
             return
         bar.update(1)
         if event["type"] == "result":
-            store.put(photo_keys[path], key_of[path], event["detections"])
+            photo_key = event.get("photo_key") or photo_keys.get(path) or detection_store.file_key(path)
+            store.put(photo_key, key_of[path], event["detections"])
             images[key_of[path]] = event["detections"]
         else:
             failed.append(f"{path}: {event['message']}")

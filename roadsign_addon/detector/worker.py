@@ -61,7 +61,8 @@ driver (``detector/fan_out.py``): its hello says ``"device": "ray"`` and adds ``
 first-line ``{"type": "error", "code": "bad_cluster", ...}`` (exit status 2). Photos are
 detected several at once, so their events interleave (each names its photo); progress events
 add ``"actor": {"node", "ip", "pid", "device"}``, results add ``"actor"``, ``"seconds"`` (the
-actor's time), ``"peak_rss_mb"`` (its process's peak memory) and ``"tries"``. Two more codes:
+actor's time), ``"peak_rss_mb"`` (its process's peak memory), ``"photo_key"`` (the photo's key in
+``core.detection_store``, hashed on the node) and ``"tries"``. Two more codes:
 ``worker_lost``, a photo whose actor died on every try, or left when no actor is (the request
 goes on), and ``bad_cluster``, a request the cluster cannot take or failed (a node that cannot
 read a photo, found before any is detected; the cluster's own failure); its ``done`` follows.
