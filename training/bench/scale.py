@@ -23,7 +23,8 @@ import threading
 import time
 from pathlib import Path
 
-PAPER_PHOTO = (7952, 5304)
+from .detector_speed import BIG_PHOTO, rss_mb
+
 PRODUCTION_FORMAT = 1
 
 
@@ -46,7 +47,7 @@ def production(scene_dir: Path, photos: int, large: int) -> list[Path]:
     for k, (src, dst) in enumerate(zip(sources, out)):
         image = cv2.imread(str(src), cv2.IMREAD_COLOR)
         if k < large:
-            image = cv2.resize(image, PAPER_PHOTO, interpolation=cv2.INTER_CUBIC)
+            image = cv2.resize(image, BIG_PHOTO, interpolation=cv2.INTER_CUBIC)
         part = dst.with_suffix(".part.jpg")
         cv2.imwrite(str(part), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
         part.replace(dst)
@@ -63,7 +64,7 @@ class PeakMemory:
 
     def _sample(self):
         while not self._stop.is_set():
-            self.peak_mb = max(self.peak_mb, _rss_mb())
+            self.peak_mb = max(self.peak_mb, rss_mb())
             self._stop.wait(self.every_s)
 
     def __enter__(self):
@@ -74,14 +75,7 @@ class PeakMemory:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join()
-        self.peak_mb = max(self.peak_mb, _rss_mb())
-
-
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        import os
-
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / (1 << 20)
+        self.peak_mb = max(self.peak_mb, rss_mb())
 
 
 def tiles_of(paths, settings) -> int:
@@ -158,7 +152,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", default="ci", help="the synthetic scene whose photos make the production (default ci)")
     parser.add_argument("--photos", type=int, default=12, help="photos in the production (default 12)")
     parser.add_argument("--large", type=int, default=2,
-                        help=f"of which enlarged to {PAPER_PHOTO[0]}x{PAPER_PHOTO[1]} (default 2)")
+                        help=f"of which enlarged to {BIG_PHOTO[0]}x{BIG_PHOTO[1]} (default 2)")
     parser.add_argument("--checkpoint", default=None, metavar="CKPT", help="detector weights (default: the shipped ones)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
     parser.add_argument("--tile", type=int, default=1024, help="detector tile (default 1024)")
@@ -194,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     result = {"photos": len(paths), "large_photos": args.large, "tiles": tiles, "threads_per_worker": args.threads,
               "checkpoint": str(checkpoint), "tile": settings.tile, "seconds_per_tile_single": per_tile,
               "runs": runs}
-    header = (f"{len(paths)} photos ({args.large} of {PAPER_PHOTO[0]}x{PAPER_PHOTO[1]}), {tiles} tiles of "
+    header = (f"{len(paths)} photos ({args.large} of {BIG_PHOTO[0]}x{BIG_PHOTO[1]}), {tiles} tiles of "
               f"{settings.tile} px, {args.threads} thread(s) per worker; {per_tile:.2f} s per tile in one process\n"
               f"{'setting':<22} {'workers':>7} {'start s':>8} {'detect s':>9} {'photo/s':>9} {'ratio':>6} "
               f"{'peak MB/worker':>13} {'overhead s':>12} {'same':>5}")
