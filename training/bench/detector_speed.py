@@ -254,7 +254,7 @@ def run_benchmark(depth: int = 18, tile: int = 512, batch: int = 1, warmup: int 
 
 # --- memory -----------------------------------------------------------------------------------
 
-def rss_mb() -> float:
+def _rss_mb() -> float:
     """This process's resident set now (MB), from /proc; the high-water mark where /proc is absent."""
     try:
         with open("/proc/self/statm") as f:
@@ -322,7 +322,7 @@ def memory_probe(photo: str, width: int, height: int, depth: int, tile: int, bat
     with torch.inference_mode():
         model(random_tiles(batch, tile, seed, "cpu"))
     _reset_peak_rss()
-    rss_before, peak_before = rss_mb(), _peak_rss_mb()
+    rss_before, peak_before = _rss_mb(), _peak_rss_mb()
     tracemalloc.start()
     t0 = time.perf_counter()
     tiles = []

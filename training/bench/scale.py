@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import threading
 import time
 from pathlib import Path
 
-from .detector_speed import BIG_PHOTO, rss_mb
+from .detector_speed import BIG_PHOTO, _peak_rss_mb, _reset_peak_rss
 
 PRODUCTION_FORMAT = 1
 
@@ -52,30 +51,6 @@ def production(scene_dir: Path, photos: int, large: int) -> list[Path]:
         cv2.imwrite(str(part), image, [cv2.IMWRITE_JPEG_QUALITY, 92])
         part.replace(dst)
     return out
-
-
-class PeakMemory:
-    """This process's resident memory, sampled while a block runs (the high-water mark of the
-    whole process would count what ran before)."""
-
-    def __init__(self, every_s: float = 0.05):
-        self.every_s, self.peak_mb = every_s, 0.0
-        self._stop = threading.Event()
-
-    def _sample(self):
-        while not self._stop.is_set():
-            self.peak_mb = max(self.peak_mb, rss_mb())
-            self._stop.wait(self.every_s)
-
-    def __enter__(self):
-        self._thread = threading.Thread(target=self._sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak_mb = max(self.peak_mb, rss_mb())
 
 
 def tiles_of(paths, settings) -> int:
@@ -108,12 +83,13 @@ def single_process(paths, checkpoint, settings, threads: int) -> dict:
         if event["type"] != "progress":
             answers[event["path"]] = event.get("detections", event.get("code"))
 
-    with PeakMemory() as memory:
-        detect_here([str(p) for p in paths], settings, detector, take, lambda: False)
+    _reset_peak_rss()   # the mark then counts the detection, not what ran before it
+    detect_here([str(p) for p in paths], settings, detector, take, lambda: False)
+    peak = _peak_rss_mb()
     wall = time.perf_counter() - loaded
     return {"setting": "single process", "workers": 1, "start_s": round(loaded - started, 2),
             "detect_s": round(wall, 2), "photos_per_s": len(paths) / wall,
-            "peak_memory_mb": [round(memory.peak_mb, 1)], "overhead_s_per_photo": 0.0, "answers": answers}
+            "peak_memory_mb": [round(peak, 1)], "overhead_s_per_photo": 0.0, "answers": answers}
 
 
 def on_ray(paths, checkpoint, settings, threads: int, workers: int) -> dict:
